@@ -482,6 +482,17 @@ class NeuralField:
                                   outputs=b["outputs"], material=b["material"],
                                   nonfinite=b["nonfinite"])
 
+    def enqueue_infer_into(self, points, valid, flags, inputs, outputs, material, nonfinite):
+        """:meth:`enqueue_infer` into caller-owned DEVICE buffers (no allocation): ``points
+        (N, n_points, 3)``, ``valid (N, n_points)``, ``flags (N, n_flags)`` uint8 and the
+        scratch ``inputs (N, n_in)`` float32, ``outputs (N, 8+M)`` float32, ``material (N,)``
+        int32, ``nonfinite (1,)`` int32 (zeroed here, then counts the samples with non-finite
+        network inputs).  Views of larger pooled arrays are fine (the query engine's reuse).
+        Enqueued only."""
+        self._enqueue_inputs(points, valid, flags, inputs)
+        return self.network.infer(self.store.params, inputs, offset=self._off_mlp,
+                                  outputs=outputs, material=material, nonfinite=nonfinite)
+
     def infer(self, points, valid=None, flags=None) -> dict:
         """Network outputs for host ``points (N, n_points, 3)`` (module docstring for the
         keys and which outputs are raw).  Batched in chunks of ``infer_chunk``."""

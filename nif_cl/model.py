@@ -6,36 +6,29 @@ cube's frame, one pose ``theta``.  The rays are traversed through the deformed v
 (:class:`~nif_cl.traverse.Traverser`), grouped into windows of ``K`` segments
 (:class:`~nif_cl.windows.Windows`, the same windows training sees) and the network is asked
 window by window — segments ``0..K-1``, then ``K..2K-1`` for the rays that got no hit, … —
-until its occlusion probability exceeds 0.5 or the ray's segments run out (a ray with more
-segments than the traversal stores is resumed where it stopped).  A hit's ``t`` is rebuilt
+until its occlusion probability exceeds 0.5 or the ray's segments run out.  A hit's ``t`` is rebuilt
 from the predicted distance (``Windows.reconstruct``, ``distance_space``), its normal from the
 predicted one (``deformed_normals``, ``normal_space``: rest normals go through ``J^{-T}`` of
 the voxel in the pose), albedo and material come from their heads.  Rays are processed in
 chunks (``chunk``, default 65536 rays), so a 4K image (8.3 M rays) never holds more than one
-chunk's segments.  Rays may start inside the grid (secondary and shadow rays).  Hits count in
+chunk's state.  Rays may start inside the grid (secondary and shadow rays).  Hits count in
 the open interval ``tmin < t < tmax``: a reconstructed ``t`` at or past ``tmax`` is a miss.
 Directions are normalized; a zero or non-finite direction or origin raises ``ValueError``;
 a pose with inverted voxels raises :class:`~nif_cl.grid.InvertedVoxelsError`.
 
-How a chunk is run (the results do not depend on it): one traversal, then window step
-``w = 0, 1, …`` asks the network about window ``w`` of every ray still undecided, in ONE
-batch.  With a :class:`~nif_cl.field.NeuralField` on the model's queue the segments stay on
-the device: :class:`~nif_cl.windows.WindowGather` (``cl/windows.cl``) gathers the step's
-windows from the traversal buffers straight into the encoder's points buffer, the field
-infers them (``enqueue_infer``, launches of at most ``field.infer_chunk`` windows) and only
-the outputs and the windows' segment data come back (one sync a step); the reconstruction
-and ``J^{-T}`` run vectorized on the host over the step's hits, while the device already
-infers the next step (its rays are known once the step's hit flags are; on a CPU device
-the two share the cores: measured neutral on PoCL, 2 cores).  Any other ``field`` (an
-object with ``infer(points, point_valid, flags)``, e.g. a test oracle) gets host windows
-(``Windows.from_segments``); both paths give the network identical inputs and return
-identical results.  Rays still undecided when their stored segments run out are resumed;
-the decided ones are given an empty interval so the resumed traversal skips them.
-``Model.last_query_stats`` (a dict, replaced by every query) reports the last query's
-``rays``, ``traversals``, window ``iterations`` (steps), ``windows`` inferred, and seconds
-spent in ``traverse_s``, ``windows_s`` (enqueueing the gathers and inferences),
-``network_s`` (waiting for them), ``reconstruct_s`` (host, overlapping the device) and
-``total_s``.
+How a query is run: by the model's :class:`~nif_cl.query.QueryEngine` (``query_engine()``),
+a wavefront loop with every per-ray state on the device (traversal to the next window,
+encoding + MLP, hit decision, ``t`` reconstruction and ``J^{-T}`` normals all in kernels; the
+host reads one counter per iteration and the outputs once per chunk of ``chunk`` rays; pooled
+buffers).  Its answers are those of the host-window path (:mod:`nif_cl.reference.query`): the
+same segments, network inputs and decisions, ``t`` and normals in double where the device has
+fp64.  The traversal's step guard counts the whole ray; rays that reach it are reported by a
+``RuntimeWarning`` (and ``last_query_stats["guard"]``).  ``Model.last_query_stats`` (a dict,
+replaced by every query) reports the last query's ``rays``, ``chunks``, window
+``iterations``, ``windows`` inferred, ``guard`` and ``total_s``.  A model is safe to share
+between threads: its queries and pose changes are serialized by a lock (they share the
+pose, the traverser and the engine's buffers); training a model while another thread
+queries it is not supported.
 
 Presets (:func:`preset`), every difference a field of :class:`ModelConfig` /
 :class:`~nif_cl.field.FieldConfig`:
@@ -74,7 +67,8 @@ import hashlib
 import json
 import math
 import struct
-import time
+import threading
+import warnings
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 
@@ -90,9 +84,10 @@ from .loss import LossConfig
 from .mesh import Mesh, NormalizeTransform
 from .network import NetworkConfig
 from .params import ParameterLayout
+from .query import QueryEngine
 from .traverse import Traverser
 from .voxelize import VoxelGrid, voxelize
-from .windows import DISTANCE_SPACES, NORMAL_SPACES, WindowGather, Windows, deformed_normals
+from .windows import DISTANCE_SPACES, NORMAL_SPACES
 
 __all__ = ["PRESETS", "ModelConfig", "preset", "Model", "ModelFileError", "FORMAT_VERSION",
            "MAGIC"]
@@ -300,10 +295,8 @@ class Model:
         self._traverser = None
         self._pose = None
         self._vc = None
-        self._wg = None
-        self._sync_stages = False   # True: wait after each window gather (profiling only)
-        self._prefetch_windows = True   # False: gather hit windows on demand (tests)
-        self._overlap_steps = True   # False: reconstruct a step before enqueuing the next
+        self._engine = None
+        self._lock = threading.RLock()
         self.last_query_stats = {}
 
     # ------------------------------------------------------------------ parts
@@ -372,12 +365,14 @@ class Model:
     def set_pose(self, theta) -> Traverser:
         """Deform the grid to ``theta`` (cached: the same pose is not set twice)."""
         th = self._theta(theta)
-        tr = self.traverser()
-        if self._pose is None or not np.array_equal(self._pose, th):
-            self._pose = None
-            tr.set_pose(self.deformation, th)   # raises InvertedVoxelsError
-            self._pose = th.copy()
-            self._vc = tr.voxel_corners.get().reshape(tr.n_occupied, 8, 3).astype(np.float64)
+        with self._lock:
+            tr = self.traverser()
+            if self._pose is None or not np.array_equal(self._pose, th):
+                self._pose = None
+                tr.set_pose(self.deformation, th)   # raises InvertedVoxelsError
+                self._pose = th.copy()
+                self._vc = tr.voxel_corners.get().reshape(tr.n_occupied, 8, 3).astype(
+                    np.float64)
         return tr
 
     # ------------------------------------------------------------------ queries
@@ -424,24 +419,33 @@ class Model:
         if not _is_int(chunk) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         o, d, t0, t1 = self._rays(origins, directions, tmin, tmax)
-        tr = self.set_pose(theta)
-        o, t0, t1, shift = self._advance_far_origins(o, d, t0, t1)
-        n = o.shape[0]
-        out = {"hit": np.zeros(n, bool), "t": np.full(n, np.inf)}
-        if shade:
-            out.update(normal=np.zeros((n, 3)), albedo=np.zeros((n, 3)),
-                       material=np.full(n, -1, np.int32))
-        self.last_query_stats = dict(rays=int(n), traversals=0, iterations=0, windows=0,
-                                     traverse_s=0.0, windows_s=0.0, network_s=0.0,
-                                     reconstruct_s=0.0)
-        t = time.perf_counter()
-        for a in range(0, n, int(chunk)):
-            b = min(n, a + int(chunk))
-            self._chunk(tr, o[a:b], d[a:b], t0[a:b], t1[a:b], out, a, shade)
-        self.last_query_stats["total_s"] = time.perf_counter() - t
+        with self._lock:
+            self.set_pose(theta)
+            o, t0, t1, shift = self._advance_far_origins(o, d, t0, t1)
+            eng = self.query_engine()
+            eng.chunk = int(chunk)
+            out = eng.run(o, d, t0, t1, shade=shade)
+            self.last_query_stats = dict(eng.last_stats)
         if shift is not None:
             out["t"] = np.where(out["hit"], out["t"] + shift, out["t"])
+        g = self.last_query_stats.get("guard", 0)
+        if g:
+            warnings.warn(f"{g} of {o.shape[0]} rays reached the traversal's step guard "
+                          f"({self.traverser().max_steps} steps): their answers stop there "
+                          "(is the pose far outside the family's parameter box?)",
+                          RuntimeWarning, stacklevel=3)
         return out
+
+    def query_engine(self) -> QueryEngine:
+        """The :class:`~nif_cl.query.QueryEngine` of this model's traverser and field (made
+        on first use; made again when either is replaced)."""
+        tr = self.traverser()
+        e = self._engine
+        if e is None or e.traverser is not tr or e.field is not self.field:
+            cfg = self.config
+            e = QueryEngine(tr, self.field, self.K, cfg.distance_space, cfg.normal_space)
+            self._engine = e
+        return e
 
     #: a ray whose origin is farther than this many bounding-box diagonals from the deformed
     #: grid's box is advanced (see :meth:`_advance_far_origins`)
@@ -481,158 +485,6 @@ class Model:
         t0 = np.maximum(np.broadcast_to(t0, shift.shape) - shift, 0.0)
         t1 = np.maximum(np.broadcast_to(t1, shift.shape) - shift, t0)   # ends before: empty
         return o, t0, t1, shift
-
-    def _gather(self) -> WindowGather:
-        if self._wg is None:
-            self._wg = WindowGather(self.queue)
-        return self._wg
-
-    def _start_step(self, seg, rays, start, stats, prefetch=True):
-        """Ask the network about ray ``rays``' windows starting at slot ``start``; returns a
-        handle for :meth:`_finish_step`.
-
-        A :class:`NeuralField` on this model's queue takes the device path: the windows are
-        gathered from the segments' device buffers into the encoder's points buffer
-        (:class:`WindowGather`) and inferred there (``enqueue_infer``), in launches of at most
-        ``field.infer_chunk`` windows, and the reads of the outputs (and, with ``prefetch``,
-        of the windows' segment data for the hits' reconstruction) are enqueued: nothing is
-        waited for here, so the host may work while the device infers.  Any other field (an
-        object with ``infer(points, point_valid, flags)``) gets host windows
-        (:meth:`Windows.from_segments` + :meth:`Windows.inputs`) at once.  Both give the
-        network exactly the same inputs."""
-        field, K = self.field, self.K
-        t = time.perf_counter()
-        if not self._device_field():
-            wnd = Windows.from_segments(seg, rays, start, K)
-            pts, pv, flags = wnd.inputs()
-            t1 = time.perf_counter()
-            r = field.infer(pts, pv, flags)
-            stats["windows_s"] += t1 - t
-            stats["network_s"] += time.perf_counter() - t1
-            return {"result": r}
-        q, g = self.queue, self._gather()
-        m = rays.size
-        h = {"start": start, "out": np.empty((m, field.network_config.n_out), np.float32),
-             "mat": np.empty(m, np.int32),
-             # the windows' segments, for the hits' reconstruction (read with the outputs)
-             "win": g.host_arrays(m, K) if prefetch else None,
-             "bad": np.zeros((-(-m // field.infer_chunk), 2), np.int32), "events": []}
-        for i, a in enumerate(range(0, m, field.infer_chunk)):
-            b = min(m, a + field.infer_chunk)
-            win = None if h["win"] is None else {k: v[a:b] for k, v in h["win"].items()}
-            pts, pv, fl, bad = g.inputs(seg, rays[a:b], start, K, window_arrays=win)
-            if self._sync_stages:
-                q.finish()
-            r = field.enqueue_infer(pts, pv, fl)
-            # keep the events until the finish: pyopencl waits for a non-blocking read whose
-            # event is dropped.  The queue is in order: the next launch reuses the buffers
-            # only after these reads.
-            h["events"] += [cl.enqueue_copy(q, h["out"][a:b], r.outputs.data, is_blocking=False),
-                            cl.enqueue_copy(q, h["mat"][a:b], r.material.data, is_blocking=False),
-                            cl.enqueue_copy(q, h["bad"][i, 0:1], bad.data, is_blocking=False),
-                            cl.enqueue_copy(q, h["bad"][i, 1:2], r.nonfinite.data,
-                                            is_blocking=False)]
-        stats["windows_s"] += time.perf_counter() - t
-        return h
-
-    def _finish_step(self, h, stats):
-        """Wait for a :meth:`_start_step` and return the network's outputs (host dict:
-        ``hit_probability``, ``distance``, ``normal``, ``albedo``, ``material``; with the
-        prefetched windows' segments under ``"_windows"``)."""
-        if "result" in h:
-            return h["result"]
-        t = time.perf_counter()
-        self.queue.finish()
-        h["events"] = []
-        self._gather().release()
-        stats["network_s"] += time.perf_counter() - t
-        bad = h["bad"].sum(axis=0)
-        if bad[0]:
-            raise ValueError(f"non-finite rest point in a valid window slot ({int(bad[0])} "
-                             f"slots of the windows at slot {h['start']})")
-        if bad[1]:
-            raise FloatingPointError(f"{int(bad[1])} samples gave non-finite network inputs "
-                                     "(are the parameters finite?)")
-        out = h["out"]
-        r = {"hit_probability": out[:, 0], "distance": out[:, 1], "normal": out[:, 2:5],
-             "albedo": out[:, 5:8], "material": h["mat"]}
-        if h["win"] is not None:
-            r["_windows"] = h["win"]
-        return r
-
-    def _hit_windows(self, seg, r, rays, hw, start):
-        """The :class:`Windows` of the hit rows ``hw`` of one window step: gathered with the
-        inputs (prefetched), else gathered now on the device path, else from the host
-        segments."""
-        if "_windows" in r:
-            return WindowGather.to_windows(r["_windows"], rays[hw], start, self.K, rows=hw)
-        if self._device_field():
-            return self._gather().windows(seg, rays[hw], start, self.K)
-        return Windows.from_segments(seg, rays[hw], start, self.K)
-
-    def _device_field(self) -> bool:
-        return isinstance(self.field, NeuralField) and self.field.queue is self.queue
-
-    def _chunk(self, tr, o, d, t0, t1, out, base, shade):
-        K, cfg = self.K, self.config
-        n = o.shape[0]
-        active = np.ones(n, bool)
-        stats = self.last_query_stats
-        ts = time.perf_counter()
-        seg = tr.traverse(o, d, t0, t1)
-        stats["traverse_s"] += time.perf_counter() - ts
-        stats["traversals"] += 1
-        while True:
-            nwin = -(-np.minimum(seg.count.astype(np.int64), seg.max_segments) // K)
-            # step w asks about window w of the rays still undecided that have one (a
-            # shrinking list); step w+1 is enqueued before step w's hits are reconstructed
-            # on the host, so the host and the device work at the same time
-            rays = np.flatnonzero(active & (nwin > 0))
-            pend = self._start_step(seg, rays, 0, stats) if rays.size else None
-            w = 0
-            while pend is not None:
-                stats["windows"] += int(rays.size)
-                stats["iterations"] += 1
-                r = self._finish_step(pend, stats)
-                hw = r["hit_probability"] > 0.5
-                had_hits = bool(hw.any())
-                hr = rays[hw]
-                active[hr] = False   # decided: a hit, or a hit past tmax (a miss)
-                nxt = rays[active[rays] & (nwin[rays] > w + 1)]
-                # fetch the windows' segments with the outputs while steps find hits (else
-                # they are gathered for the hits only, when some appear)
-                pend = None
-                if nxt.size and self._overlap_steps:
-                    pend = self._start_step(seg, nxt, (w + 1) * K, stats,
-                                            prefetch=had_hits and self._prefetch_windows)
-                tr0 = time.perf_counter()
-                if had_hits:
-                    sub = self._hit_windows(seg, r, rays, hw, w * K)
-                    rec = sub.reconstruct(r["distance"][hw], cfg.distance_space)
-                    ok = (rec.t > t0[hr]) & (rec.t < t1[hr])
-                    g = hr[ok] + base
-                    out["hit"][g] = True
-                    out["t"][g] = rec.t[ok]
-                    if shade:
-                        nd = deformed_normals(r["normal"][hw], rec, cfg.normal_space, self._vc,
-                                              self.voxels.occupied, self.resolution)
-                        out["normal"][g] = nd[ok]
-                        out["albedo"][g] = r["albedo"][hw][ok]
-                        out["material"][g] = r["material"][hw][ok]
-                stats["reconstruct_s"] += time.perf_counter() - tr0
-                if nxt.size and not self._overlap_steps:
-                    pend = self._start_step(seg, nxt, (w + 1) * K, stats,
-                                            prefetch=had_hits and self._prefetch_windows)
-                rays = nxt
-                w += 1
-            more = active & seg.overflow
-            if not more.any():
-                break
-            ts = time.perf_counter()
-            # decided rays get an empty interval: the resumed traversal skips them at once
-            seg = tr.traverse(o, d, t0, np.where(active, t1, t0), resume=seg)
-            stats["traverse_s"] += time.perf_counter() - ts
-            stats["traversals"] += 1
 
     # ------------------------------------------------------------------ sizes
     @property

@@ -38,13 +38,9 @@ normalized; ``"deformed"`` → the prediction, normalized.  A zero vector stays 
 Everything here is vectorized float64 NumPy over the windows (a window's ``K`` is small and
 the work is a few dozen flops a window, far below the traversal's and the network's).
 
-:class:`WindowGather` is the device side used by the queries (:meth:`nif_cl.model.Model.trace`):
-it gathers the windows of a list of rays straight from a
-:class:`~nif_cl.traverse.Segments`' device buffers (``cl/windows.cl``, float64 twin
-:mod:`nif_cl.reference.windows`) into the encoder's points buffer, so the traversal's
-segment arrays never travel to the host; only the windows asked about (``K`` slots a ray)
-come back, for the reconstruction of the hits.  Its results are exactly those of
-:meth:`Windows.from_segments` and :meth:`Windows.inputs`.
+The query engine (:mod:`nif_cl.query`, ``cl/query.cl``) builds the same windows on the device
+straight from the traversal and repeats :meth:`Windows.reconstruct` and
+:func:`rest_to_deformed_normal` there; this module's float64 code is its reference.
 
 :func:`rest_to_deformed_normal` evaluates the trilinear Jacobian as 3×3 component arrays
 (the same products summed in the same order as the plain ``einsum`` formula kept in
@@ -58,7 +54,7 @@ import numpy as np
 
 from .encoding import assemble_window
 
-__all__ = ["Windows", "Reconstruction", "WindowGather", "DISTANCE_SPACES", "NORMAL_SPACES",
+__all__ = ["Windows", "Reconstruction", "DISTANCE_SPACES", "NORMAL_SPACES",
            "window_counts", "enumerate_windows", "rest_to_deformed_normal", "deformed_normals"]
 
 DISTANCE_SPACES = ("rest", "deformed")
@@ -260,153 +256,6 @@ class Windows:
         r = self.r0[rows, k] + s[:, None] * (self.r1[rows, k] - self.r0[rows, k])
         return Reconstruction(t=t, k=k.astype(np.int64), s=s, rest_point=r,
                               voxel=self.voxel[rows, k], n_nonfinite=nbad)
-
-
-class _Raw:
-    """A cl.Buffer with the ``.data`` attribute of a pyopencl Array (kernel argument)."""
-
-    __slots__ = ("data",)
-
-    def __init__(self, buf):
-        self.data = buf
-
-
-class WindowGather:
-    """Query windows gathered on the OpenCL device from a :class:`~nif_cl.traverse.Segments`'
-    device buffers (``cl/windows.cl``).  ``WindowGather(queue=None, local_size=64)``.
-
-    :meth:`inputs` gives the encoder's inputs of ``m`` windows as DEVICE arrays (views of
-    buffers this object reuses: valid until its next call), :meth:`windows` the host
-    :class:`Windows` of a (small) set of windows for the reconstruction.  Window ``i`` is
-    ray ``rays[i]``'s slots ``start .. start+K-1``, as in :meth:`Windows.from_segments`."""
-
-    def __init__(self, queue=None, local_size=64):
-        from . import runtime
-
-        self.queue = runtime.get_queue(queue)
-        prg = runtime.build_program(self.queue, "windows.cl")
-        self._k_inputs = prg.kernel("window_inputs")
-        self._k_segments = prg.kernel("window_segments")
-        info = runtime.device_info(self.queue)
-        self.local_size = int(max(1, min(int(local_size), info.max_work_group_size)))
-        self._bufs = {}
-        self._keep = []   # ray buffers and read events of enqueued work (see release)
-        self._round_up = runtime.round_up
-
-    def _buf(self, name, n, dtype):
-        import pyopencl.array as cla
-
-        a = self._bufs.get(name)
-        if a is None or a.size < n:
-            a = cla.empty(self.queue, max(int(n), 1), dtype)
-            self._bufs[name] = a
-        return a
-
-    def _args(self, segments, rays, start, K):
-        import pyopencl as cl
-
-        K = _check_K(K)
-        for name in ("count", "voxel", "t0", "t1", "r0", "r1"):
-            if name not in getattr(segments, "device", {}):
-                raise TypeError("segments must be a nif_cl.traverse.Segments (device buffers)")
-        r = np.ascontiguousarray(np.asarray(rays).reshape(-1), dtype=np.int32)
-        if r.size and (r.min() < 0 or r.max() >= segments.n):
-            raise ValueError(f"ray indices outside [0, {segments.n})")
-        if int(start) < 0:
-            raise ValueError("window starts must be >= 0")
-        m = int(r.size)
-        # a fresh buffer initialized from the host array (a copy made in this thread, no
-        # queue round trip), kept until release()
-        mf = cl.mem_flags
-        buf = cl.Buffer(self.queue.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
-                        hostbuf=r if m else np.zeros(1, np.int32))
-        self._keep.append(buf)
-        return K, m, _Raw(buf)
-
-    @staticmethod
-    def host_arrays(m, K):
-        """Empty host arrays for :meth:`inputs`' ``window_arrays``: ``voxel (m,K) int32``,
-        ``t0, t1 (m,K) float32``, ``r0, r1 (m,K,3) float32``, ``valid (m,K) uint8``."""
-        return {"voxel": np.empty((m, K), np.int32), "t0": np.empty((m, K), np.float32),
-                "t1": np.empty((m, K), np.float32), "r0": np.empty((m, K, 3), np.float32),
-                "r1": np.empty((m, K, 3), np.float32), "valid": np.empty((m, K), np.uint8)}
-
-    def inputs(self, segments, rays, start, K, window_arrays=None):
-        """``points (m, 2K, 3) float32``, ``point_valid (m, 2K) uint8``, ``flags (m, K)
-        uint8`` (device arrays, :meth:`Windows.inputs` of the same windows) and ``n_bad``, a
-        device int32 counter of valid slots holding a non-finite rest point (the caller
-        reads it with the results; :func:`nif_cl.encoding.assemble_window` raises on those).
-        ``window_arrays`` (optional, :meth:`host_arrays` of ``m`` rows): also gather the
-        windows' segment data (``cl/windows.cl`` ``window_segments``) and enqueue its
-        non-blocking read into those host arrays.  Enqueued only: nothing is waited for (the
-        host arrays are filled once the caller has synchronized the queue; then call
-        :meth:`release`).  The returned device arrays are reused by the next call: enqueue
-        their consumers before it (the queue is in order)."""
-        import pyopencl as cl
-
-        K, m, d = self._args(segments, rays, start, K)
-        q, S = self.queue, int(segments.max_segments)
-        pts = self._buf("points", m * 2 * K * 3, np.float32)[:m * 2 * K * 3].reshape(m, 2 * K, 3)
-        pv = self._buf("point_valid", m * 2 * K, np.uint8)[:m * 2 * K].reshape(m, 2 * K)
-        fl = self._buf("flags", m * K, np.uint8)[:m * K].reshape(m, K)
-        bad = self._buf("n_bad", 1, np.int32)[:1]
-        cl.enqueue_fill_buffer(q, bad.data, np.int32(0), 0, 4)
-        if m:
-            dv = segments.device
-            ls = self.local_size
-            self._k_inputs(q, (self._round_up(m * K, ls),), (ls,), np.int32(m), np.int32(K),
-                           np.int32(S), np.int32(start), d.data, dv["count"].data,
-                           dv["r0"].data, dv["r1"].data, pts.data, pv.data, fl.data, bad.data)
-            if window_arrays is not None:
-                self._enqueue_segments(segments, d, m, start, K, window_arrays)
-        return pts, pv, fl, bad
-
-    def _enqueue_segments(self, segments, d, m, start, K, host):
-        import pyopencl as cl
-
-        q, S = self.queue, int(segments.max_segments)
-        names = ("voxel", "t0", "t1", "r0", "r1", "valid")
-        for name in names:
-            if host[name].shape[0] != m or not host[name].flags.c_contiguous:
-                raise ValueError(f"window_arrays[{name!r}] must be C-contiguous with {m} rows")
-        bufs = [self._buf(f"seg_{name}", host[name].size, host[name].dtype) for name in names]
-        dv = segments.device
-        ls = self.local_size
-        self._k_segments(q, (self._round_up(m * K, ls),), (ls,), np.int32(m), np.int32(K),
-                         np.int32(S), np.int32(start), d.data, dv["count"].data,
-                         dv["voxel"].data, dv["t0"].data, dv["t1"].data, dv["r0"].data,
-                         dv["r1"].data, *(b.data for b in bufs))
-        # keep the read events: pyopencl waits for a non-blocking read when its event is
-        # dropped, which would make every read a sync
-        self._keep.extend(cl.enqueue_copy(q, host[name], b.data, is_blocking=False)
-                          for name, b in zip(names, bufs))
-
-    def windows(self, segments, rays, start, K) -> "Windows":
-        """The host :class:`Windows` of ray ``rays[i]``'s slots ``start .. start+K-1`` (equal
-        to ``Windows.from_segments(segments, rays, start, K)``); one sync."""
-        K, m, d = self._args(segments, rays, start, K)
-        h = self.host_arrays(m, K)
-        if m:
-            self._enqueue_segments(segments, d, m, start, K, h)
-            self.queue.finish()
-            self.release()
-        return self.to_windows(h, rays, start, K)
-
-    def release(self):
-        """Drop the ray buffers and read events kept for enqueued work: call it after the
-        queue has been synchronized (a dropped read event that is not complete is waited
-        for)."""
-        self._keep = []
-
-    @staticmethod
-    def to_windows(host, rays, start, K, rows=None) -> "Windows":
-        """:class:`Windows` of gathered host arrays (:meth:`host_arrays`), optionally only
-        the rows ``rows`` (a mask or indices); ``rays`` are those rows' rays."""
-        h = host if rows is None else {k: v[rows] for k, v in host.items()}
-        rays64 = np.asarray(rays, dtype=np.int64).reshape(-1)
-        return Windows(K, h["voxel"], h["t0"], h["t1"], h["r0"], h["r1"],
-                       h["valid"].astype(bool), rays=rays64,
-                       start=np.full(rays64.size, int(start), np.int64))
 
 
 def _normalize(v):

@@ -1,22 +1,21 @@
-"""The query fast path (nif_cl.windows.WindowGather, cl/windows.cl, and Model.trace's device
-path): the device window gather against its float64 twin (nif_cl.reference.windows) and
-against Windows.from_segments, on real traversal segments (overflowed rays, slots past the
-count, K = 1 and 3) and on hand-built buffers (garbage past the count, a non-finite rest
-point in a valid slot); and Model.trace / occluded through the device path bit-identical to
-the host path (the same network asked through NeuralField.infer on host windows).  Seeded;
-R = 16 on the bundled default scene; a few seconds."""
-from types import SimpleNamespace
-
+"""The query engine (nif_cl.query.QueryEngine, cl/query.cl) against its float64 twin, the
+host-window path (nif_cl.reference.query.query_windows: Traverser segments, host windows,
+NeuralField.infer, float64 reconstruction and J^-T normals): the windows query_advance
+writes are exactly the traversal's segments (K = 1, 2, 3); Model.trace / occluded equal the
+twin (both distance and normal spaces, tmin/tmax, the float path within float32 rounding);
+pooled buffers reused across queries of other sizes and poses; the step guard reported;
+two threads sharing a model.  Seeded; R = 16 on the bundled default scene."""
 import numpy as np
-import pyopencl.array as cla
 import pytest
 
 from nif_cl import data, deform
 from nif_cl.dataset import DatasetConfig, deformed_bounds, kind_counts, sample_rays
 from nif_cl.model import Model, preset
+from nif_cl.query import QueryEngine
+from nif_cl.reference import query as refq
 from nif_cl.reference import windows as ref
 from nif_cl.traverse import Traverser
-from nif_cl.windows import WindowGather, Windows
+from nif_cl.windows import Windows, enumerate_windows
 
 R = 16
 
@@ -52,8 +51,8 @@ def rays_for(model, theta, n, rng, mix=(0.5, 0.25, 0.25)):
 
 
 class HostOnly:
-    """The same network, reachable only through the host API ``infer``: Model.trace then
-    takes its host path (Windows.from_segments + Windows.inputs + NeuralField.infer)."""
+    """The same network, reachable only through the host API ``infer``: the query engine then
+    sends each iteration's inputs to the host and its outputs back."""
 
     def __init__(self, field):
         self.field = field
@@ -62,139 +61,230 @@ class HostOnly:
         return self.field.infer(points, valid, flags)
 
 
-@pytest.mark.parametrize("K,start", [(1, 0), (1, 5), (3, 3)])
-def test_gather_matches_twin_and_from_segments(queue, mesh, K, start):
-    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R))
-    tr = Traverser(m.voxels, queue, max_segments=8).set_pose(m.deformation, np.array([2.0]))
-    rng = np.random.default_rng(11 + K + start)
-    o, d, tmin = rays_for(m, np.array([2.0]), 3000, rng)
-    seg = tr.traverse(o, d, tmin)
-    assert seg.overflow.any() and (seg.count == 0).any()  # both edge cases are exercised
-    # windows of rays that have one at `start`, in random order, with repeats
-    have = np.flatnonzero(seg.count > start)
-    rays = rng.choice(have, 2 * have.size)
-    g = WindowGather(queue)
-    pts, pv, fl, bad = g.inputs(seg, rays, start, K)
-    pts, pv, fl, bad = pts.get(), pv.get(), fl.get(), int(bad.get()[0])
-    P, PV, FL, BAD = ref.window_inputs(seg.count, seg.r0, seg.r1, rays, start, K)
-    # a gather copies float32 values: exactly the twin's float64 values rounded to float32
-    assert np.array_equal(pts, P.astype(np.float32))
-    assert np.array_equal(pv, PV) and np.array_equal(fl, FL) and bad == BAD == 0
-    host = Windows.from_segments(seg, rays, start, K)
-    hp, hpv, hfl = host.inputs()
-    assert np.array_equal(pts, hp) and np.array_equal(pv, hpv) and np.array_equal(fl, hfl)
-    assert 0 < fl.mean() <= 1 and (K == 1 or fl.mean() < 1)  # K = 3: empty slots occur
-    w = g.windows(seg, rays, start, K)
-    for name in ("voxel", "t0", "t1", "r0", "r1", "valid", "rays", "start"):
-        assert np.array_equal(getattr(w, name), getattr(host, name)), name
-    S = ref.window_segments(seg.count, seg.voxel, seg.t0, seg.t1, seg.r0, seg.r1, rays,
-                            start, K)
-    for name in ("voxel", "t0", "t1", "r0", "r1"):
-        assert np.array_equal(getattr(w, name), S[name]), name
-    assert np.array_equal(w.valid, S["valid"].astype(bool))
+
+class Recorder:
+    """A network oracle that says "miss" to every window (so every window of every ray is
+    walked) and records the inputs it is shown."""
+
+    def __init__(self, K):
+        self.rows = []
+        self.K = K
+
+    def infer(self, points, valid=None, flags=None):
+        m = points.shape[0]
+        self.rows.append(np.concatenate([points.reshape(m, -1), valid.reshape(m, -1),
+                                         flags.reshape(m, -1)], axis=1).astype(np.float64))
+        z = np.zeros(m, np.float32)
+        return {"hit_probability": z, "distance": z, "normal": np.zeros((m, 3), np.float32),
+                "albedo": np.zeros((m, 3), np.float32), "material": np.zeros(m, np.int32)}
 
 
-def test_gather_garbage_past_count_and_nonfinite(queue):
-    """Slots past the count hold NaN (as the traversal leaves garbage there): never read.
-    A NaN in a valid slot is counted (the model raises ValueError on it)."""
-    rng = np.random.default_rng(4)
-    n, S, K = 200, 6, 2
-    count = rng.integers(0, S + 1, n).astype(np.int32)
-    r0 = rng.uniform(0, 1, (n, S, 3)).astype(np.float32)
-    r1 = rng.uniform(0, 1, (n, S, 3)).astype(np.float32)
-    past = np.arange(S)[None, :] >= count[:, None]
-    r0[past] = np.nan
-    r1[past] = np.inf
-    vox = rng.integers(0, 99, (n, S)).astype(np.int32)
-    t0 = rng.uniform(0, 1, (n, S)).astype(np.float32)
-    t1 = t0 + 0.1
-    vox[past] = 12345
-    t0[past] = np.nan
-
-    def fake(r0, r1):
-        dev = {k: cla.to_device(queue, np.ascontiguousarray(a).ravel()) for k, a in
-               (("count", count), ("voxel", vox), ("t0", t0), ("t1", t1), ("r0", r0),
-                ("r1", r1))}
-        return SimpleNamespace(device=dev, n=n, max_segments=S)
-
-    g = WindowGather(queue)
-    rays = np.arange(n)
-    for start in (0, 3, 5):
-        pts, pv, fl, bad = g.inputs(fake(r0, r1), rays, start, K)
-        P, PV, FL, BAD = ref.window_inputs(count, r0, r1, rays, start, K)
-        assert np.array_equal(pts.get(), P.astype(np.float32))
-        assert np.isfinite(pts.get()).all() and BAD == int(bad.get()[0]) == 0
-        assert np.array_equal(pv.get(), PV) and np.array_equal(fl.get(), FL)
-        ok = rays[count > start]
-        w = g.windows(fake(r0, r1), ok, start, K)
-        Sg = ref.window_segments(count, vox, t0, t1, r0, r1, ok, start, K)
-        for name in ("voxel", "t0", "t1", "r0", "r1"):
-            assert np.array_equal(getattr(w, name), Sg[name]), name
-        assert (w.voxel[~w.valid] == -1).all()
-    # two valid slots turned non-finite: both counted, by the kernel and the twin
-    i = np.flatnonzero(count >= 2)[:2]
-    r0b = r0.copy()
-    r0b[i[0], 0, 1] = np.nan
-    r0b[i[1], 1, 2] = -np.inf
-    pts, pv, fl, bad = g.inputs(fake(r0b, r1), rays, 0, K)
-    assert int(bad.get()[0]) == ref.window_inputs(count, r0b, r1, rays, 0, K)[3] == 2
-    with pytest.raises(ValueError, match="outside"):
-        g.inputs(fake(r0, r1), [n], 0, K)
-    with pytest.raises(ValueError, match="K"):
-        g.inputs(fake(r0, r1), rays, 0, 0)
+def _sorted_rows(a):
+    return a[np.lexsort(a.T[::-1])]
 
 
-def test_device_path_equals_host_path(model):
-    """Model.trace through the device gather + enqueue_infer gives exactly what the host
-    windows + NeuralField.infer give (same inputs, same kernels): bit-identical outputs,
-    also with tmax, small chunks (several inference launches) and occluded."""
+def _ref_query(model, o, d, theta, tmin=0.0, tmax=np.inf, shade=True):
+    """The float64 twin on the model's traverser, rays as Model.trace prepares them."""
+    oo, dd, t0, t1 = model._rays(o, d, tmin, tmax)
+    tr = model.set_pose(theta)
+    cfg = model.config
+    return refq.query_windows(tr, model.field, model.K, cfg.distance_space, cfg.normal_space,
+                              oo, dd, t0, t1, shade=shade)
+
+
+def _assert_same(a, b, tol=0.0, what=""):
+    """hit, albedo, material exactly equal; t and normal within ``tol`` (absolute)."""
+    assert np.array_equal(a["hit"], b["hit"]), what
+    for k in ("albedo", "material"):
+        if k in a:
+            assert np.array_equal(a[k], b[k]), (what, k)
+    assert np.array_equal(np.isinf(a["t"]), np.isinf(b["t"])), what
+    h = a["hit"]
+    assert np.abs(a["t"][h] - b["t"][h]).max(initial=0.0) <= tol, what
+    if "normal" in a:
+        assert np.abs(a["normal"] - b["normal"]).max(initial=0.0) <= tol, what
+
+
+@pytest.mark.parametrize("K", [1, 2, 3])
+def test_advance_windows_are_the_traversal_segments(queue, mesh, K):
+    """query_advance's windows, iteration after iteration, are exactly Windows.from_segments
+    of a one-pass traversal (the same cl/hexahedron.h state machine): compared as multisets
+    of rows (points, validity, flags; the engine's row order is the atomic counter's),
+    exactly (bit for bit)."""
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R, segments_per_query=K))
+    theta = np.array([2.0])
+    rng = np.random.default_rng(30 + K)
+    o, d, tmin = rays_for(m, theta, 3000, rng)
+    oo, dd, t0, t1 = m._rays(o, d, tmin, np.inf)
+    tr = m.set_pose(theta)
+    rec = Recorder(K)
+    eng = QueryEngine(tr, rec, K, chunk=1024)      # 3 chunks, the last one short
+    res = eng.run(oo, dd, t0, t1)
+    assert not res["hit"].any()
+    got = _sorted_rows(np.concatenate(rec.rows))
+    big = Traverser(m.voxels, queue, max_segments=256).set_pose(m.deformation, theta)
+    seg = big.traverse(oo, dd, t0, t1)
+    assert not seg.overflow.any()
+    rays, win = enumerate_windows(seg.count, K)
+    want = []
+    for w in np.unique(win):
+        sel = rays[win == w]
+        wnd = Windows.from_segments(seg, sel, w * K, K)
+        pts, pv, fl = wnd.inputs()
+        n = sel.size
+        want.append(np.concatenate([pts.reshape(n, -1), pv.reshape(n, -1),
+                                    fl.reshape(n, -1)], axis=1).astype(np.float64))
+    want = _sorted_rows(np.concatenate(want))
+    assert got.shape == want.shape and np.array_equal(got, want)
+    # every window was inferred once, and rays without one never were
+    assert eng.last_stats["windows"] == rays.size
+
+
+def test_engine_equals_host_window_twin(model):
+    """Model.trace / occluded (the engine, fp64 reconstruction on PoCL) against the float64
+    twin: hit, albedo and material exactly equal; t and normals within 1e-12 (the device
+    repeats the host formulas' double operations in order: 0 observed; 1e-12 leaves room for
+    a correctly rounded sqrt/division that a device computes differently).  With tmin
+    (secondary and interior rays), a finite tmax that cuts hits, chunks of 1100 rays, and the
+    engine's host-network path (same answers)."""
     rng = np.random.default_rng(21)
     theta = np.array([-1.5])
     o, d, tmin = rays_for(model, theta, 3000, rng)
-    field = model.field
-    model.field.infer_chunk = 700   # windows of one step span several launches
-    try:
-        a = model.trace(o, d, theta, tmin=tmin, chunk=1100)
-        sa = dict(model.last_query_stats)
-        model.field = HostOnly(field)
-        b = model.trace(o, d, theta, tmin=tmin, chunk=1100)
-        sb = dict(model.last_query_stats)
-    finally:
-        model.field = field
-        field.infer_chunk = field.DEFAULT_INFER_CHUNK
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
-    # the hits' windows gathered on demand (as in a step after one without hits) instead of
-    # prefetched with the outputs, and each step reconstructed before the next is enqueued
-    # (no host/device overlap): the same
-    for attr in ("_prefetch_windows", "_overlap_steps"):
-        setattr(model, attr, False)
-        try:
-            f = model.trace(o, d, theta, tmin=tmin, chunk=1100)
-        finally:
-            setattr(model, attr, True)
-        for k in a:
-            assert np.array_equal(a[k], f[k]), (attr, k)
-    # the network answers both ways, on rays that have segments (not only misses of rays
-    # that cross no voxel)
+    a = model.trace(o, d, theta, tmin=tmin, chunk=1100)
+    b = _ref_query(model, o, d, theta, tmin=tmin)
+    _assert_same(a, b, 1e-12, "trace")
     seg = model.traverser().traverse(o, d, tmin)
-    assert 20 < a["hit"].sum() < (seg.count > 0).sum() - 20
-    # the same windows were asked in the same steps; resumed rays exist (2 slots, K = 2)
-    for k in ("windows", "iterations", "traversals"):
-        assert sa[k] == sb[k], k
-    assert sa["traversals"] > 3 and sa["windows"] > (seg.count > 0).sum()
+    assert 20 < a["hit"].sum() < (seg.count > 0).sum() - 20   # the network decides both ways
+    assert model.last_query_stats["chunks"] == 3
     tmax = np.where(a["hit"], a["t"] * 0.999, 2.0)
     c = model.trace(o, d, theta, tmin=tmin, tmax=tmax)
+    _assert_same(c, _ref_query(model, o, d, theta, tmin=tmin, tmax=tmax), 1e-12, "tmax")
+    assert c["hit"].sum() < a["hit"].sum()
+    occ = model.occluded(o, d, theta, tmin=tmin)
+    assert np.array_equal(occ, a["hit"])
+    assert np.array_equal(occ, _ref_query(model, o, d, theta, tmin=tmin, shade=False)["hit"])
+    field = model.field
     model.field = HostOnly(field)
     try:
-        e = model.trace(o, d, theta, tmin=tmin, tmax=tmax)
-        occ_host = model.occluded(o, d, theta, tmin=tmin)
+        e = model.trace(o, d, theta, tmin=tmin)
     finally:
         model.field = field
-    for k in c:
-        assert np.array_equal(c[k], e[k]), k
-    assert np.array_equal(model.occluded(o, d, theta, tmin=tmin), occ_host)
-    assert np.array_equal(occ_host, a["hit"])
+    _assert_same(a, e, 0.0, "host network")
+
+
+@pytest.mark.parametrize("spaces", [("deformed", "rest"), ("rest", "deformed"),
+                                    ("deformed", "deformed")])
+def test_engine_other_spaces(mesh, spaces):
+    """The deformed distance space (t = t0_first + D, snapped into a segment) and the
+    deformed normal space (the prediction normalized): equal to the twin as above."""
+    ds, ns = spaces
+    m = Model(mesh, deform.Bend(), preset("proposed", resolution=R, segments_per_query=3,
+                                          distance_space=ds, normal_space=ns), seed=3)
+    p = m.field.get_params()
+    b = m.field.layout["encoding"]
+    p[b.offset:b.end] = np.random.default_rng(9).uniform(-3.0, 3.0, b.size)
+    m.field.set_params(p)
+    theta = m.deformation.sample(1, np.random.default_rng(4))[0]
+    o, d, tmin = rays_for(m, theta, 2500, np.random.default_rng(5))
+    a = m.trace(o, d, theta, tmin=tmin)
+    _assert_same(a, _ref_query(m, o, d, theta, tmin=tmin), 1e-12, spaces)
+    assert a["hit"].sum() > 50
+
+
+def test_engine_float_path(model):
+    """The float32 reconstruction (devices without fp64; forced here): t within 1e-6
+    relative + 1e-7 absolute of the twin (a few float32 roundings of values <= ~3), normals
+    within 1e-5 (J^-T's products and the normalization in float32); hit decisions equal
+    except where the twin's t lies within that tolerance of tmin (none expected here)."""
+    rng = np.random.default_rng(22)
+    theta = np.array([0.7])
+    o, d, tmin = rays_for(model, theta, 2500, rng)
+    tr = model.set_pose(theta)
+    oo, dd, t0, t1 = model._rays(o, d, tmin, np.inf)
+    cfg = model.config
+    eng = QueryEngine(tr, model.field, model.K, cfg.distance_space, cfg.normal_space,
+                      force_float=True)
+    assert not eng.double
+    a = eng.run(oo, dd, t0, t1)
+    b = refq.query_windows(tr, model.field, model.K, cfg.distance_space, cfg.normal_space,
+                           oo, dd, t0, t1)
+    tol_t = 1e-6 * np.abs(b["t"]) + 1e-7
+    near = b["hit"] & (np.abs(b["t"] - t0) <= tol_t)
+    assert np.array_equal(a["hit"] | near, b["hit"] | near)
+    h = a["hit"] & b["hit"]
+    assert h.sum() > 50
+    assert (np.abs(a["t"][h] - b["t"][h]) <= tol_t[h]).all()
+    assert np.abs(a["normal"][h] - b["normal"][h]).max() <= 1e-5
+    assert np.array_equal(a["material"][h], b["material"][h])
+
+
+def test_pooled_buffers_reused_across_sizes_and_poses(model):
+    """One engine, queries of 5000 (two chunks of 4096), 300, 9000 rays and another pose,
+    then the first query again: each equals a fresh engine's answer (exactly), the pool is
+    allocated once (at the chunk size) and never again."""
+    cfg = model.config
+    rng = np.random.default_rng(23)
+    poses = [np.array([0.4]), np.array([-1.1])]
+    tr = model.set_pose(poses[0])
+    eng = QueryEngine(tr, model.field, model.K, cfg.distance_space, cfg.normal_space,
+                      chunk=4096)
+    cases = []
+    for n, pi in ((5000, 0), (300, 0), (9000, 1), (5000, 0)):
+        if n == 5000 and cases:
+            o, d, tmin, pi = cases[0][:4]
+        else:
+            o, d, tmin = rays_for(model, poses[pi], n, rng)
+        cases.append((o, d, tmin, pi))
+        model.set_pose(poses[pi])
+        oo, dd, t0, t1 = model._rays(o, d, tmin, np.inf)
+        got = eng.run(oo, dd, t0, t1)
+        fresh = QueryEngine(tr, model.field, model.K, cfg.distance_space, cfg.normal_space,
+                            chunk=4096).run(oo, dd, t0, t1)
+        _assert_same(got, fresh, 0.0, (n, pi))
+        assert eng.n_allocations == 1 and eng.pool_rays == 4096
+
+
+def test_step_guard_is_reported(mesh, queue):
+    """A traverser with a tiny step guard: the rays it stops are counted (the same rays the
+    twin's one-pass traversal flags) and Model.trace warns; they are never dropped silently."""
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R))
+    theta = np.array([1.0])
+    m._traverser = Traverser(m.voxels, m.queue, max_segments=m.max_segments, max_steps=3)
+    m._pose = None
+    o, d, tmin = rays_for(m, theta, 2000, np.random.default_rng(24))
+    with pytest.warns(RuntimeWarning, match="step guard"):
+        m.trace(o, d, theta, tmin=tmin)
+    ref_tr = Traverser(m.voxels, queue, max_segments=256, max_steps=3).set_pose(
+        m.deformation, theta)
+    oo, dd, t0, t1 = m._rays(o, d, tmin, np.inf)
+    want = ref_tr.traverse(oo, dd, t0, t1).guard_hit
+    assert 0 < want.sum() == m.last_query_stats["guard"]
+
+
+def test_two_threads_share_a_model(model):
+    """Two threads tracing one model at different poses get exactly the answers of serial
+    queries (queries and pose changes are serialized by the model's lock)."""
+    import threading
+
+    rng = np.random.default_rng(25)
+    poses = [np.array([0.9]), np.array([-0.6])]
+    rays = [rays_for(model, p, 4000, rng) for p in poses]
+    serial = [model.trace(o, d, p, tmin=tm) for (o, d, tm), p in zip(rays, poses)]
+    got = [[None] * 3, [None] * 3]
+
+    def work(i):
+        o, d, tm = rays[i]
+        for r in range(3):
+            got[i][r] = model.trace(o, d, poses[i], tmin=tm, chunk=1500)
+
+    th = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for t in th:
+        t.start()
+    for t in th:
+        t.join()
+    for i in range(2):
+        for r in range(3):
+            _assert_same(got[i][r], serial[i], 0.0, (i, r))
 
 
 def test_fast_normals_equal_plain_formula():
