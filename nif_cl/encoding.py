@@ -297,7 +297,7 @@ class Encoding:
     """ψ = φ∘γ on an OpenCL device: parameter count, init, forward, backward.
 
     ``vector_width``: points per work-item of the forward kernel, processed with OpenCL vector
-    types (1, 2, 4 or 8; default ``CPU_VECTOR_WIDTH`` = 8 on CPU devices, 1 elsewhere);
+    types (1, 2, 4 or 8; default :meth:`cpu_vector_width` on CPU devices, 1 elsewhere);
     ``backward_vector_width`` the same for the backward kernels (default 1: the scatter is
     per lane anyway, and 1 measured fastest for the private-table mode on PoCL).
     ``local_size``: work-group size of the forward / atomic-backward kernels (default
@@ -308,6 +308,16 @@ class Encoding:
     DEFAULT_LOCAL_SIZE = 64
     CPU_VECTOR_WIDTH = 8
 
+    @classmethod
+    def cpu_vector_width(cls, info) -> int:
+        """Forward points per work-item on a CPU: ``CPU_VECTOR_WIDTH`` (8) where the device
+        prefers 16-lane float vectors (AVX-512), 4 where it prefers 8 or fewer (AVX2):
+        measured on PoCL 3.0, AMD EPYC (AVX2), 2 points a sample: 3.2 M samples/s with 4
+        lanes, 2.95 M with 8, 2.5 M with 2.  The outputs do not depend on it (per-lane
+        arithmetic)."""
+        pw = int(getattr(info, "preferred_float_vector_width", 16) or 16)
+        return cls.CPU_VECTOR_WIDTH if pw >= 16 else 4
+
     def __init__(self, config: EncodingConfig | None = None, queue=None, local_size: int | None = None,
                  vector_width: int | None = None, backward_vector_width: int | None = None):
         self.config = config if config is not None else EncodingConfig()
@@ -316,7 +326,7 @@ class Encoding:
         self.queue = runtime.get_queue(queue)
         self.info = runtime.device_info(self.queue)
         if vector_width is None:
-            vector_width = self.CPU_VECTOR_WIDTH if self.info.is_cpu else 1
+            vector_width = self.cpu_vector_width(self.info) if self.info.is_cpu else 1
         if backward_vector_width is None:
             backward_vector_width = 1
         for name, v in (("vector_width", vector_width), ("backward_vector_width", backward_vector_width)):

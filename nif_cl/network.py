@@ -168,10 +168,16 @@ class NetworkConfig:
         return 2 * (self.n_in * w + (h - 1) * w * w + w * self.n_out)
 
 
-def default_rows(width: int) -> int:
-    """Samples per work-item: as many as keep ``rows x width/16`` float16 accumulators
-    within 16 vector registers (AVX-512 has 32): 8 for W<=32, 4 for W=64, 2 for W=128."""
-    return max(1, min(8, 256 // int(width)))
+def default_rows(width: int, float_vector_width: int = 16) -> int:
+    """Samples per work-item: as many as keep the ``rows x width/16`` float16 accumulators
+    within 16 vector registers of the device's preferred float vector width (a float16 is
+    one 512-bit register, two 256-bit ones): with 16 lanes (AVX-512) 8 for W<=32, 4 for
+    W=64, 2 for W=128; with 8 lanes (AVX2) half that.  Measured for inference on PoCL 3.0,
+    W = 64, 85 inputs, H = 3: AMD EPYC (AVX2) 2.9 M rows/s with 1 or 2 rows, 2.1 M with 4;
+    the outputs are bit-identical for any row count (each row's sums run in the same
+    order)."""
+    lanes = 16 if int(float_vector_width) >= 16 else max(1, int(float_vector_width))
+    return max(1, min(8, 16 * lanes // int(width)))
 
 
 class InferenceResult(NamedTuple):
@@ -247,7 +253,8 @@ class Network:
 
     * ``infer_group_size``: work-group size of ``mlp_infer`` (default 64, capped by the
       kernel's limit); ``infer_rows``: samples per work-item (default
-      :func:`default_rows`: each weight load serves that many samples).
+      :func:`default_rows` for the device's preferred float vector width: each weight load
+      serves that many samples).
     * ``train_tile``: samples per training work-group (default 64), halved until the
       tile's local memory and the kernel's work-group limit fit the device;
       ``train_rows``: samples per work-item (default :func:`default_rows`), so a group
@@ -271,7 +278,11 @@ class Network:
 
         self.layout = _ref.layout(config)
         auto_rows = default_rows(config.width)
-        infer_rows = auto_rows if infer_rows is None else infer_rows
+        # inference: sized for this device's vector registers (bit-identical outputs for any
+        # row count); training keeps the 16-lane rule (its per-group gradient sums follow
+        # the tile's row layout, so results stay those of earlier versions)
+        infer_rows = (default_rows(config.width, self.device.preferred_float_vector_width)
+                      if infer_rows is None else infer_rows)
         train_rows = auto_rows if train_rows is None else train_rows
         if infer_rows not in (1, 2, 4, 8):
             raise ValueError(f"infer_rows must be 1, 2, 4 or 8, got {infer_rows}")

@@ -102,6 +102,8 @@ def test_from_json_rejects_unknown_keys():
 def test_supported_widths_and_default_rows():
     assert SUPPORTED_WIDTHS == (16, 32, 64, 128)
     assert [default_rows(w) for w in SUPPORTED_WIDTHS] == [8, 8, 4, 2]
+    # 8-lane devices (AVX2): half the rows (their float16 takes two registers)
+    assert [default_rows(w, 8) for w in SUPPORTED_WIDTHS] == [8, 4, 2, 1]
 
 
 # --------------------------------------------------------------------------- parameters
