@@ -13,8 +13,11 @@
 index, pyopencl's syntax), ``P`` (first device of platform ``P``) or a case-insensitive
 substring of ``"<platform> <device>"``; without it ``PYOPENCL_CTX`` and then
 :mod:`nif_cl.runtime`'s default (PoCL CPU) apply.  Mistakes in the input (missing or
-corrupt files, unknown scenes or deformations, poses of the wrong length, …) print one
-line ``nif-cl: error: …`` on stderr and exit with status 2.
+corrupt files, unknown scenes or deformations, poses of the wrong length, an ``--out``
+that cannot be written, an image too large, …) print one line ``nif-cl: error: …`` on
+stderr and exit with status 2.  ``train`` checks that ``--out`` can be written before it
+trains; if the save still fails at the end, the model goes to a fallback file (named on
+stderr) and the exit status is 1.
 """
 from __future__ import annotations
 
@@ -35,6 +38,10 @@ DEFORMATION_ALIASES = {
     "skinning": "lbs", "lbs": "lbs", "identity": "identity",
 }
 CLI_DEFORMATIONS = ("twist", "bend", "taper", "stretch", "wave", "skinning")
+#: ``render``: most pixels of one image (4096 x 4096).  A render holds every pixel's rays,
+#: query results, reference, error maps and previews in memory at once, a few hundred
+#: bytes a pixel (about 8 GiB at this bound).
+MAX_RENDER_PIXELS = 4096 * 4096
 
 
 class UserError(ValueError):
@@ -144,6 +151,81 @@ def _existing_file(path, what="model file"):
     if not p.is_file():
         raise UserError(f"{what} {str(path)!r} is not a file")
     return p
+
+
+def check_writable(path, what="--out") -> Path:
+    """``Path(path)`` after checking that a file can be written there, before any work:
+    refuses an existing directory, an existing non-regular file (a device, a fifo) and an
+    existing read-only file (no write bit: checked on the mode, since ``os.access`` says
+    yes to root), creates missing parent folders, and probes the folder by creating and
+    removing a temporary file.  Raises :class:`UserError` naming the path and the reason."""
+    import stat
+    import tempfile
+
+    p = Path(path)
+    if not p.name or p.name in (".", ".."):
+        raise UserError(f"{what} {str(path)!r} is not a file name (e.g. model.nif)")
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise UserError(f"{what} {str(path)!r} cannot be written ({exc.strerror or exc})") \
+            from None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise UserError(f"{what} {str(path)!r} is a directory; give a file name "
+                            "(e.g. model.nif)")
+        if not stat.S_ISREG(st.st_mode):
+            raise UserError(f"{what} {str(path)!r} exists and is not a regular file")
+        if not st.st_mode & 0o222:
+            raise UserError(f"{what} {str(path)!r} is read-only (mode "
+                            f"{stat.S_IMODE(st.st_mode):04o}); remove it or pick another name")
+    parent = p.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.probe.", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+        if isinstance(exc, (FileExistsError, NotADirectoryError)):
+            why = "a component of the folder is not a directory"
+        raise UserError(f"{what} {str(path)!r} cannot be written: folder {str(parent)!r}: "
+                        f"{why}") from None
+    return p
+
+
+def save_model(model, out: Path) -> Path:
+    """``model.save(out)``; when that fails anyway (after :func:`check_writable` passed: the
+    disk filled up, the folder went away, ...), the trained model is saved to a fallback
+    file ``<stem>.unsaved-<time>-<pid><suffix>`` in the current folder, else in the system
+    temporary folder, and a warning on stderr says where.  Returns the path written;
+    raises :class:`UserError` if nothing could be written."""
+    import tempfile
+
+    try:
+        model.save(str(out))
+        return out
+    except OSError as exc:
+        err = exc
+    name = (f"{out.stem or 'model'}.unsaved-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+            f"{out.suffix or '.nif'}")
+    tried = []
+    for folder in (Path.cwd(), Path(tempfile.gettempdir())):
+        fb = folder / name
+        if fb in tried:
+            continue
+        tried.append(fb)
+        try:
+            model.save(str(fb))
+        except OSError:
+            continue
+        print(f"nif-cl: warning: could not write --out {str(out)!r} "
+              f"({_one_line(err)}); saved the trained model to {fb} instead", file=sys.stderr)
+        return fb
+    raise UserError(f"could not write --out {str(out)!r} ({_one_line(err)}) nor a fallback "
+                    f"file ({', '.join(str(t) for t in tried)})")
 
 
 def load_model(path, queue, mesh=None):
@@ -257,11 +339,11 @@ def _cmd_train(args) -> int:
 
     if args.preset not in PRESETS:
         raise UserError(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
+    out = check_writable(args.out)  # fail at once, not after training
+    if args.checkpoint is not None:
+        check_writable(args.checkpoint, "--checkpoint")
     deformation = make_deformation(args.deformation)
     mesh = load_mesh(args.mesh)
-    out = Path(args.out)
-    if out.exists() and out.is_dir():
-        raise UserError(f"--out {args.out!r} is a directory; give a file name (e.g. model.nif)")
     q = select_device(args.device)
     if args.target_normal_deg is not None or args.target_distance_voxels is not None:
         return _train_autosize(args, mesh, deformation, q, out)
@@ -281,11 +363,10 @@ def _cmd_train(args) -> int:
     if args.checkpoint is not None and "checkpoint" in tfields:
         tkw["checkpoint"] = args.checkpoint
     tcfg = TrainConfig(**{k: v for k, v in tkw.items() if k in tfields})
-    out.parent.mkdir(parents=True, exist_ok=True)  # fail before training, not after
     t0 = time.perf_counter()
     report = train(model, tcfg)
     wall = time.perf_counter() - t0
-    model.save(str(out))
+    saved = save_model(model, out)
     print(f"trained {args.preset} on {args.mesh!r} under {deformation.name} at R={args.resolution} "
           f"for {args.steps} steps in {wall:.1f} s "
           f"({getattr(report, 'samples_per_s', float('nan')):.3g} samples/s) on "
@@ -314,8 +395,8 @@ def _cmd_train(args) -> int:
     rec = getattr(report, "recoveries", None) or []
     if rec:
         print(f"divergence recoveries: {len(rec)}")
-    print(f"wrote {out} ({out.stat().st_size} bytes)")
-    return 0
+    print(f"wrote {saved} ({saved.stat().st_size} bytes)")
+    return 0 if saved == out else 1
 
 
 def _train_autosize(args, mesh, deformation, q, out) -> int:
@@ -331,12 +412,13 @@ def _train_autosize(args, mesh, deformation, q, out) -> int:
                         f"{args.preset!r}")
     tcfg = default_train_config(steps=args.steps, batch_size=args.batch_size or 4096,
                                 seed=args.seed)
-    out.parent.mkdir(parents=True, exist_ok=True)  # fail before training, not after
     res = autosize(mesh, deformation, args.target_normal_deg, args.target_distance_voxels,
                    train_config=tcfg, seed=args.seed, include_default=True, queue=q,
                    progress=print)
-    res.model.save(str(out))
-    print(f"wrote {out} ({out.stat().st_size} bytes)")
+    saved = save_model(res.model, out)
+    print(f"wrote {saved} ({saved.stat().st_size} bytes)")
+    if saved != out:
+        return 1
     return 0 if res.met else 3
 
 
@@ -358,9 +440,19 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def check_image_size(width, height):
+    """Refuse a ``--width x --height`` image of more than :data:`MAX_RENDER_PIXELS`."""
+    n = int(width) * int(height)
+    if n > MAX_RENDER_PIXELS:
+        raise UserError(f"--width {width} x --height {height} = {n} pixels is too large: at "
+                        f"most {MAX_RENDER_PIXELS} pixels (4096x4096) per image, since a "
+                        "render keeps a few hundred bytes per pixel in memory")
+
+
 def _cmd_render(args) -> int:
     from . import metrics, render
 
+    check_image_size(args.width, args.height)
     q = select_device(args.device)
     if args.keyframes is not None and args.pose is not None:
         raise UserError("give --pose or --keyframes, not both")

@@ -23,8 +23,31 @@ __all__ = [
 ]
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where Linux allows (/proc), else by the
+    classic set-and-restore."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
 class atomic_path:
-    """Context manager giving a temporary path beside ``path``; renamed over it on success."""
+    """Context manager giving a temporary path beside ``path``; renamed over it on success.
+
+    The temporary file (``.<name>.XXXX<suffix>`` in ``path``'s folder, created empty) is
+    what the block writes.  On a clean exit it gets the mode ``path`` would have had -- a
+    replaced file keeps its mode, a new file gets the umask default ``0o666 & ~umask`` --
+    and is renamed over ``path`` (``os.replace``).  On any failure (an exception inside the
+    block, a failed ``chmod`` or ``os.replace``) the temporary file is removed, ``path`` is
+    left untouched and the exception propagates.
+    """
 
     def __init__(self, path, suffix=None):
         self.path = Path(path)
@@ -38,11 +61,22 @@ class atomic_path:
         self.tmp = Path(tmp)
         return self.tmp
 
+    def _mode(self) -> int:
+        try:
+            return os.stat(self.path).st_mode & 0o7777
+        except FileNotFoundError:
+            return 0o666 & ~_umask()
+
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            os.replace(self.tmp, self.path)
-        else:
+        if exc_type is not None:
             self.tmp.unlink(missing_ok=True)
+            return False
+        try:
+            os.chmod(self.tmp, self._mode())
+            os.replace(self.tmp, self.path)
+        except BaseException:
+            self.tmp.unlink(missing_ok=True)
+            raise
         return False
 
 

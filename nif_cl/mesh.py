@@ -26,7 +26,13 @@ applies):
 * **Degenerate triangles** (twice the area <= ``DEGENERATE_RTOL`` x the square of the
   triangle's longest edge, which includes repeated vertices) are dropped after welding with
   a :class:`DegenerateTrianglesWarning` saying how many; every per-face array stays aligned.
-  Unreferenced vertices stay (their generated normal is 0).
+  Unreferenced vertices stay (their generated normal is 0).  The test (and the normals)
+  square areas in float64: a mesh where that overflows (edges beyond about ``MAX_EDGE``
+  = 1e77) is refused as "coordinates too large", one whose longest edge is below
+  ``MIN_EDGE`` (1e-75, where it underflows) as "coordinates too small", not as degenerate.
+* **File checks.** An OBJ must be UTF-8 text and a PLY's vertices must have ``x``, ``y``
+  and ``z``; otherwise :class:`MeshError` says so (trimesh itself would fail with a
+  missing-module or ``KeyError`` message).
 * **Normals.** The file's vertex normals when it has them (re-normalized; a zero-length one
   falls back to the generated one), else ``igl.per_vertex_normals`` with *angle* weighting
   (insensitive to how a surface is triangulated). A mirroring node transform flips the
@@ -84,6 +90,8 @@ __all__ = [
     "SUPPORTED_FORMATS",
     "DEFAULT_COLOR",
     "DEGENERATE_RTOL",
+    "MAX_EDGE",
+    "MIN_EDGE",
 ]
 
 #: File extensions ``load_mesh`` accepts (lower case).
@@ -92,6 +100,11 @@ SUPPORTED_FORMATS = (".obj", ".ply", ".glb", ".gltf", ".off", ".stl")
 DEFAULT_COLOR = (0.8, 0.8, 0.8)
 #: A triangle is degenerate when ``|e1 x e2| <= DEGENERATE_RTOL * max_edge**2``.
 DEGENERATE_RTOL = 1e-12
+#: Supported edge lengths: the area test squares ``|e1 x e2|`` (edge length to the 4th
+#: power), which overflows float64 beyond about 1e77 and underflows below about 1e-77;
+#: a mesh outside ``[MIN_EDGE, MAX_EDGE]`` is refused as "coordinates too large/small".
+MAX_EDGE = 1e77
+MIN_EDGE = 1e-75
 
 ALBEDO_KINDS = ("texture", "vertex", "face", "constant")
 
@@ -689,9 +702,25 @@ def _assemble(parts: Sequence[_Part], name: str, source: Optional[str], weld: bo
 
     # degenerate triangles
     p0, p1, p2 = V[Fc[:, 0]], V[Fc[:, 1]], V[Fc[:, 2]]
-    cross = np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
-    longest2 = np.max(np.stack([((p1 - p0) ** 2).sum(1), ((p2 - p1) ** 2).sum(1),
-                                ((p0 - p2) ** 2).sum(1)]), axis=0)
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        cross = np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
+        longest2 = np.max(np.stack([((p1 - p0) ** 2).sum(1), ((p2 - p1) ** 2).sum(1),
+                                    ((p0 - p2) ** 2).sum(1)]), axis=0)
+    over = ~(np.isfinite(cross) & np.isfinite(longest2))
+    if over.any():
+        i = int(np.flatnonzero(over)[0])
+        raise MeshError(f"{name}: coordinates too large: the squared areas of "
+                        f"{int(over.sum())} of {len(Fc)} triangles overflow float64 (largest "
+                        f"|coordinate| {float(np.abs(V).max()):.3g}; first triangle {i}); "
+                        f"edges must stay below about {MAX_EDGE:g}: rescale the mesh")
+    with np.errstate(over="ignore", invalid="ignore"):
+        longest_edge = float(max(np.abs(p1 - p0).max(), np.abs(p2 - p1).max(),
+                                 np.abs(p0 - p2).max()))
+    if 0 < longest_edge < MIN_EDGE:
+        raise MeshError(f"{name}: coordinates too small: the squared areas of its "
+                        f"triangles underflow float64 (longest edge component "
+                        f"{longest_edge:.3g}; the longest edge must be at least about "
+                        f"{MIN_EDGE:g}): rescale the mesh")
     degenerate = cross <= DEGENERATE_RTOL * longest2
     n_deg = int(degenerate.sum())
     if n_deg:
@@ -884,6 +913,48 @@ def _obj_assets(path: Path, on_missing: str):
     return map_kd, order, split
 
 
+def _check_obj_text(path: Path) -> None:
+    """An OBJ is UTF-8 (or ASCII) text; anything else (binary data, another encoding) is
+    refused here, naming the first offending byte, rather than by whatever trimesh trips
+    over (it needs the optional ``charset_normalizer`` to guess other encodings)."""
+    raw = path.read_bytes()
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        kind = "binary data" if b"\0" in raw else "text in another encoding"
+        raise MeshError(f"{path} is not a text OBJ file: byte {exc.start} (0x{raw[exc.start]:02x}) "
+                        f"is not valid UTF-8 (the file looks like {kind}; OBJ is a UTF-8 "
+                        "text format)") from None
+
+
+def _check_ply_header(path: Path) -> None:
+    """A PLY's ``vertex`` element must have ``x``, ``y`` and ``z`` properties (trimesh
+    otherwise fails with ``KeyError: 'z'``); a file without a ``ply`` header line is not
+    a PLY file."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if not head.startswith(b"ply"):
+        raise MeshError(f"{path} is not a PLY file (it does not start with 'ply')")
+    end = head.find(b"end_header")
+    if end < 0:
+        return  # trimesh reports the truncated / oversized header
+    element, props = None, {}
+    for line in head[:end].decode("ascii", errors="replace").splitlines():
+        w = line.split()
+        if len(w) >= 2 and w[0] == "element":
+            element = w[1]
+            props.setdefault(element, [])
+        elif len(w) >= 3 and w[0] == "property" and element is not None:
+            props[element].append(w[-1])
+    if "vertex" in props:
+        missing = [c for c in ("x", "y", "z") if c not in props["vertex"]]
+        if missing:
+            have = ", ".join(props["vertex"]) or "none"
+            raise MeshError(f"{path}: the PLY vertices have no {', '.join(missing)} "
+                            f"propert{'y' if len(missing) == 1 else 'ies'} (they have: {have}); "
+                            "a mesh needs 3-D vertices x, y, z")
+
+
 def _missing(on_missing: str, msg: str) -> None:
     if on_missing == "raise":
         raise MeshError(msg + " (pass on_missing='warn' to load it without)")
@@ -932,12 +1003,19 @@ def load_mesh(source, *, weld: bool = True, on_missing: str = "raise",
                             f"{path}; supported: {', '.join(SUPPORTED_FORMATS)}")
         map_kd, split = {}, {}
         if ext == ".obj":
+            _check_obj_text(path)
             map_kd, order, split = _obj_assets(path, on_missing)
+        elif ext == ".ply":
+            _check_ply_header(path)
         try:
             scene = trimesh.load_scene(str(path), process=False, **split)
         except IndexError as exc:
             raise MeshError(f"could not load {path}: a face index is out of range "
                             f"(trimesh: IndexError: {exc})") from exc
+        except ImportError as exc:
+            raise MeshError(f"could not load {path}: trimesh needs the optional module "
+                            f"{getattr(exc, 'name', None) or exc} to read this file (is it a "
+                            f"valid {ext[1:].upper()} file?)") from exc
         except Exception as exc:
             raise MeshError(f"could not load {path}: {type(exc).__name__}: {exc}") from exc
         if map_kd:  # textures named by the MTL that trimesh did not load

@@ -589,11 +589,35 @@ class Model:
     @classmethod
     def load(cls, path, queue=None, mesh=None) -> "Model":
         """Read a model file (module docstring); ``mesh`` (optional) is attached
-        (:meth:`attach_mesh`)."""
+        (:meth:`attach_mesh`).
+
+        The read is bounded: ``path`` must be a regular file (a device such as ``/dev/zero``,
+        a fifo or a socket is refused before it is opened) of at most 4 GiB (``2**32`` bytes,
+        far above any model this code builds); the fixed prefix is read and checked (magic,
+        version, declared header size against the file size) before the rest, and no more
+        than the file's size is read.  Any of these failures is a :class:`ModelFileError`; a
+        missing file raises ``FileNotFoundError``."""
+        import os
+        import stat
+
+        max_bytes = 1 << 32
         p = Path(path)
         try:
-            data = p.read_bytes()
-        except FileNotFoundError:
+            st = os.stat(p)
+            if not stat.S_ISREG(st.st_mode):
+                kind = "a directory" if stat.S_ISDIR(st.st_mode) else \
+                    "a device, fifo or socket"
+                raise ModelFileError(f"{p}: not a model file: it is {kind}, not a regular file")
+            if st.st_size > max_bytes:
+                raise ModelFileError(f"{p}: {st.st_size} bytes is larger than any model file "
+                                     f"(at most {max_bytes} bytes = 4 GiB)")
+            with open(p, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                head = f.read(_PREFIX.size + _DIGEST)
+                _parse(head, str(p), file_size=size)   # prefix checks only
+                rest = max(0, min(size, max_bytes) - len(head)) + 1  # +1: a grown file is caught
+                data = head + f.read(rest)
+        except (FileNotFoundError, ModelFileError):
             raise
         except OSError as exc:
             raise ModelFileError(f"{p}: cannot read the model file ({exc})") from None
@@ -604,37 +628,74 @@ class Model:
 
     @classmethod
     def from_bytes(cls, data: bytes, queue=None, name="model") -> "Model":
+        """The model in ``data`` (the bytes of a model file).  Every malformed part -- the
+        framing, the checksum, a header field of the wrong type or value, configs that do
+        not rebuild the stored layout -- raises :class:`ModelFileError` naming it."""
         hdr, params = _parse(data, name)
+
+        kinds = {dict: "a JSON object", int: "an integer", str: "a string",
+                 bool: "true or false", (int, float): "a number"}
+
+        def need(v, kind, what):
+            ok = (isinstance(v, kind) and not isinstance(v, bool)) if kind is not bool \
+                else isinstance(v, bool)
+            if not ok:
+                raise ModelFileError(f"{name}: the header's {what} must be {kinds[kind]}, "
+                                     f"got {v!r:.80}")
+            return v
+
         try:
-            config = ModelConfig.from_dict(hdr["config"])
+            config = ModelConfig.from_dict(need(hdr["config"], dict, "config"))
             deformation = deformation_from_json(hdr["deformation"])
-            transform = NormalizeTransform.from_json(hdr["transform"])
-            vxh = hdr["voxels"]
-            R = int(vxh["resolution"])
-            bits = np.frombuffer(base64.b64decode(vxh["occupancy_bits"], validate=True),
-                                 dtype=np.uint8)
+            transform = NormalizeTransform.from_json(need(hdr["transform"], dict, "transform"))
+            vxh = need(hdr["voxels"], dict, "voxels")
+            R = need(vxh["resolution"], int, "voxels.resolution")
+            if not 1 <= R <= 2048:
+                raise ModelFileError(f"{name}: the header's voxel resolution {R} is outside "
+                                     "[1, 2048]")
+            bits = np.frombuffer(base64.b64decode(need(vxh["occupancy_bits"], str,
+                                                       "voxels.occupancy_bits"),
+                                                  validate=True), dtype=np.uint8)
             if bits.size != (R ** 3 + 7) // 8:
                 raise ModelFileError(f"{name}: the occupancy has {bits.size} bytes, resolution "
                                      f"{R} needs {(R ** 3 + 7) // 8}")
             occ = np.unpackbits(bits, count=R ** 3).astype(bool).reshape(R, R, R)
-            nt = int(vxh.get("n_triangles", -1))
-            voxels = VoxelGrid(R, occ, eps=float(vxh["eps"]), solid=bool(vxh["solid"]),
+            nt = need(vxh.get("n_triangles", -1), int, "voxels.n_triangles")
+            eps = need(vxh["eps"], (int, float), "voxels.eps")
+            voxels = VoxelGrid(R, occ, eps=float(eps), solid=need(vxh["solid"], bool,
+                                                                 "voxels.solid"),
                                n_triangles=None if nt < 0 else nt)
-            if voxels.n_occupied != int(vxh["n_occupied"]):
+            if voxels.n_occupied != need(vxh["n_occupied"], int, "voxels.n_occupied"):
                 raise ModelFileError(f"{name}: the occupancy has {voxels.n_occupied} voxels, the "
                                      f"header says {vxh['n_occupied']}")
-            n_mat = int(hdr["n_materials"])
+            n_mat = need(hdr["n_materials"], int, "n_materials")
+            if n_mat < 1:
+                raise ModelFileError(f"{name}: the header's n_materials must be >= 1, got "
+                                     f"{n_mat}")
             names = hdr.get("material_names")
-            stored_field = FieldConfig.from_dict(hdr["field_config"])
-            stored_layout = ParameterLayout.from_dict(hdr["params"]["layout"])
+            if names is not None and not (isinstance(names, list) and len(names) == n_mat
+                                          and all(isinstance(x, str) for x in names)):
+                raise ModelFileError(f"{name}: the header's material_names must be a list of "
+                                     f"{n_mat} strings, got {names!r:.80}")
+            seed = need(hdr.get("seed", 0), int, "seed")
+            training = hdr.get("training")
+            if training is not None:
+                need(training, dict, "training")
+            stored_field = FieldConfig.from_dict(need(hdr["field_config"], dict,
+                                                      "field_config"))
+            stored_layout = ParameterLayout.from_dict(need(hdr["params"]["layout"], dict,
+                                                           "params.layout"))
+            model = cls(None, deformation, config, queue, seed=seed,
+                        _voxels=voxels, _transform=transform, _n_materials=n_mat,
+                        _material_names=names)
         except ModelFileError:
             raise
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                OverflowError) as exc:
+            what = f"missing field {exc}" if isinstance(exc, KeyError) else \
+                f"{type(exc).__name__}: {exc}"
             raise ModelFileError(f"{name}: the header does not describe a valid model "
-                                 f"({type(exc).__name__}: {exc})") from None
-        model = cls(None, deformation, config, queue, seed=int(hdr.get("seed", 0)),
-                    _voxels=voxels, _transform=transform, _n_materials=n_mat,
-                    _material_names=names)
+                                 f"({what})") from None
         if model.field_config != stored_field:
             raise ModelFileError(f"{name}: the stored field config does not match the one this "
                                  "nif_cl builds from the model config")
@@ -644,14 +705,18 @@ class Model:
         if not np.isfinite(params).all():
             raise ModelFileError(f"{name}: the parameters hold non-finite values")
         model.field.set_params(params)
-        model.training = dict(hdr.get("training") or {})
+        model.training = dict(training or {})
         return model
 
 
-def _parse(data: bytes, name: str):
-    """Check a model file's framing and checksum; returns ``(header dict, params)``."""
-    n = len(data)
-    if n < _PREFIX.size + _DIGEST:
+def _parse(data: bytes, name: str, file_size=None):
+    """Check a model file's framing and checksum; returns ``(header dict, params)``.
+
+    With ``file_size`` (the size of the whole file), ``data`` may be just its first bytes:
+    only the prefix is checked (size, magic, version, declared header size against
+    ``file_size``) and ``None`` is returned."""
+    n = len(data) if file_size is None else int(file_size)
+    if n < _PREFIX.size + _DIGEST or len(data) < _PREFIX.size:
         raise ModelFileError(f"{name}: truncated or not a nif_cl model file ({n} bytes)")
     magic, version, hlen = _PREFIX.unpack_from(data, 0)
     if magic != MAGIC:
@@ -662,11 +727,16 @@ def _parse(data: bytes, name: str):
     if _PREFIX.size + hlen + _DIGEST > n:
         raise ModelFileError(f"{name}: truncated: the header alone needs "
                              f"{_PREFIX.size + hlen + _DIGEST} bytes, the file has {n}")
+    if file_size is not None:
+        return None
     hdr = None
+    count = None
     try:
         hdr = json.loads(data[_PREFIX.size:_PREFIX.size + hlen].decode("utf-8"))
-        count = int(hdr["params"]["count"])
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        c = hdr["params"]["count"]
+        if isinstance(c, int) and not isinstance(c, bool) and c >= 0:
+            count = c
+    except (ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError, RecursionError):
         count = None
     if count is not None:
         want = _PREFIX.size + hlen + 4 * count + _DIGEST
@@ -679,8 +749,9 @@ def _parse(data: bytes, name: str):
     if hashlib.sha256(body).digest() != digest:
         raise ModelFileError(f"{name}: checksum mismatch: the file is corrupt (sha256 of its "
                              "contents differs from the one stored in it)")
-    if hdr is None or count is None:
-        raise ModelFileError(f"{name}: the header is not valid JSON with a params count")
+    if not isinstance(hdr, dict) or count is None:
+        raise ModelFileError(f"{name}: the header is not a JSON object with a params count "
+                             "(an integer >= 0)")
     if hdr.get("format") != "nif_cl.Model" or hdr.get("format_version") != FORMAT_VERSION:
         raise ModelFileError(f"{name}: header format {hdr.get('format')!r} version "
                              f"{hdr.get('format_version')!r} does not match the file's")

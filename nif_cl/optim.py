@@ -59,7 +59,9 @@ class OptimizerConfig:
     ``weight_decay`` (0.0), ``weight_decay_groups`` (``("mlp_weights",)``), ``schedule``
     (``"constant" | "exponential" | "cosine"``), ``decay_rate`` (0.33), ``decay_interval``
     (10000), ``decay_start`` (0), ``warmup_steps`` (0), ``total_steps`` (0; cosine needs it
-    > ``warmup_steps``), ``min_lr_factor`` (0.0).
+    > ``warmup_steps``), ``min_lr_factor`` (0.0).  Numbers may be Python or numpy scalars;
+    they are stored as Python ``float`` (float fields) and ``int`` (integer fields), so
+    :meth:`to_json` always works.
     """
 
     learning_rate: float = 1e-2
@@ -93,6 +95,10 @@ class OptimizerConfig:
             v = getattr(self, name)
             if not ok(v):
                 raise ValueError(f"OptimizerConfig.{name} must be {what}, got {v!r}")
+            if _int(v) and isinstance(getattr(type(self), name), int):
+                object.__setattr__(self, name, int(v))     # numpy ints -> int
+            elif _real(v):
+                object.__setattr__(self, name, float(v))   # numpy floats / ints -> float
 
         fin = lambda v: _real(v) and math.isfinite(v)  # noqa: E731
         need("learning_rate", lambda v: fin(v) and v > 0, "a finite number > 0")

@@ -37,6 +37,7 @@ except ImportError as exc:  # pragma: no cover - exercised only on broken instal
 
 __all__ = [
     "NoOpenCLPlatformError",
+    "DeviceSelectionError",
     "KernelBuildError",
     "Program",
     "get_context",
@@ -60,6 +61,11 @@ INSTALL_HINT = (
 
 class NoOpenCLPlatformError(RuntimeError):
     """No OpenCL platform or device could be found."""
+
+
+class DeviceSelectionError(ValueError):
+    """``PYOPENCL_CTX`` names no usable OpenCL device; the message gives its value and the
+    available platforms and devices."""
 
 
 class KernelBuildError(RuntimeError):
@@ -126,14 +132,36 @@ def get_queue(q: "cl.Context | cl.CommandQueue | None" = None) -> "cl.CommandQue
 _context_queues: dict = {}
 
 
+def _device_listing(plats) -> str:
+    out = []
+    for pi, p in enumerate(plats):
+        try:
+            devs = p.get_devices()
+        except cl.Error:
+            devs = []
+        names = ", ".join(f"{pi}:{di} {d.name.strip()}" for di, d in enumerate(devs))
+        out.append(f"platform {pi} {p.name.strip()!r}: {names or 'no devices'}")
+    return "; ".join(out)
+
+
 def default_queue() -> "cl.CommandQueue":
-    """The process-wide default queue (created on first use)."""
+    """The process-wide default queue (created on first use).  A ``PYOPENCL_CTX`` that
+    matches no device (or whose context cannot be created) raises
+    :class:`DeviceSelectionError` naming its value and the available devices."""
     global _default_queue
     with _lock:
         if _default_queue is None:
-            if os.environ.get("PYOPENCL_CTX"):
-                _platforms()
-                ctx = cl.create_some_context(interactive=False)
+            env = os.environ.get("PYOPENCL_CTX")
+            if env:
+                plats = _platforms()
+                try:
+                    ctx = cl.create_some_context(interactive=False)
+                except (cl.Error, ValueError, IndexError) as exc:
+                    why = " ".join(str(exc).split()) or type(exc).__name__
+                    raise DeviceSelectionError(
+                        f"PYOPENCL_CTX={env!r} does not select an OpenCL device ({why}); "
+                        f"available: {_device_listing(plats)}; set it to 'P:D' (platform "
+                        "and device index) or unset it") from None
             else:
                 ctx = cl.Context([_choose_device()])
             _default_queue = cl.CommandQueue(ctx)

@@ -26,6 +26,23 @@ Choices made where the paper and DESIGN.md are silent:
   on the degenerate triangle's segment to within rounding.
 - Vertices are rounded to float32 (nearest) on upload; :attr:`TriangleTracer.vertices32`
   holds exactly what the device traces.  Faces are int32 indices checked to lie in range.
+- ``tmin`` must be finite (not NaN, not infinite) and ``tmax`` not NaN nor below ``tmin``
+  (``tmin == tmax`` is an empty interval: a miss), the rule of :meth:`nif_cl.model.Model.trace`;
+  a violation raises ``ValueError`` naming how many rays and the first index, as does a
+  ``tmin``/``tmax`` array whose length is not the number of rays.
+- **Scale.**  The float32 watertight test computes products of three coordinate
+  differences, which overflow beyond about 1e12 and lose precision to subnormals below
+  about 1e-13.  A mesh whose bounds leave the safe range (``max |coord| > 1e4`` or
+  ``extent < 1e-4``, :data:`SAFE_MAX_COORD` / :data:`SAFE_MIN_EXTENT`) is therefore traced
+  in a normalized frame: vertices and ray origins are translated by the centre of the
+  mesh's box and scaled by a power of two ``s`` (box extent in ``[0.5, 1)``) in float64 on
+  the host, ``tmin``/``tmax`` are multiplied by ``s``, and ``t`` is divided by it (exact:
+  ``s`` is a power of two).  Barycentrics and triangle ids do not change under this
+  similarity.  Meshes inside the safe range are traced as given (bit-identical to no
+  frame).  :attr:`TriangleTracer.frame` is ``(offset (3,), scale)``; ``vertices32`` is in
+  that frame.  Supported: ``max |coord| <= 1e30`` and ``extent >= 1e-30`` (or a mesh of
+  one point); beyond these ``ValueError`` says so.  Rays whose origins lie very far from
+  the mesh (more than ~1e12 box extents) still overflow in float32.
 - ``intersect``/``occluded`` wait for the device and return host arrays;
   :attr:`TriangleTracer.last_timings` splits the last call into host preparation, device
   time and read-back.
@@ -42,6 +59,7 @@ primitive as ours on 100.00 % of the rays; ratio nif_cl/embreex 0.27 and 0.31.
 """
 from __future__ import annotations
 
+import math
 import time
 import weakref
 from collections import OrderedDict
@@ -57,9 +75,16 @@ __all__ = ["TriangleTracer", "TraceResult", "trace_reference", "clear_tracer_cac
            "BvhStackOverflowError"]
 
 _DEFAULT_STACK = 64
+#: Meshes with ``max |coord|`` above this or a box extent below :data:`SAFE_MIN_EXTENT`
+#: are traced in a normalized frame (module docstring, "Scale").
+SAFE_MAX_COORD = 1e4
+SAFE_MIN_EXTENT = 1e-4
+_MAX_COORD = 1e30
+_MIN_EXTENT = 1e-30
 
 
 def _check_vertices(vertices, n_expected=None):
+    """Checked vertices as float64 ``(V, 3)`` (they must also fit float32)."""
     v = np.asarray(vertices)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
@@ -68,15 +93,71 @@ def _check_vertices(vertices, n_expected=None):
                          f"for), got {v.shape[0]}; build a new TriangleTracer instead")
     if not np.issubdtype(v.dtype, np.number):
         raise ValueError(f"vertices must be numeric, got dtype {v.dtype}")
-    v32 = np.ascontiguousarray(v, dtype=np.float32)
-    bad = ~np.isfinite(v32).all(axis=1)
+    v64 = np.ascontiguousarray(v, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        bad = ~np.isfinite(v64.astype(np.float32)).all(axis=1)
     if bad.any():
         idx = np.flatnonzero(bad)
         raise ValueError(f"{idx.size} vertex position(s) are NaN, infinite or beyond float32 "
                          f"range; first at index {int(idx[0])}: {v[idx[0]].tolist()}")
-    if v32.size and np.abs(v32).max() > 1e30:
-        raise ValueError("vertex coordinates beyond 1e30 are not supported (float32 BVH)")
-    return v32
+    if v64.size and np.abs(v64).max() > _MAX_COORD:
+        raise ValueError(f"vertex coordinates beyond {_MAX_COORD:g} are not supported "
+                         f"(float32 distances); largest |coordinate| {np.abs(v64).max():.3g}")
+    return v64
+
+
+def _frame(v64):
+    """``(offset (3,) float64, scale)`` of the tracing frame (module docstring, "Scale")."""
+    if v64.shape[0] == 0:
+        return np.zeros(3), 1.0
+    lo, hi = v64.min(axis=0), v64.max(axis=0)
+    extent = float((hi - lo).max())
+    if extent == 0.0 or (np.abs(v64).max() <= SAFE_MAX_COORD and extent >= SAFE_MIN_EXTENT):
+        return np.zeros(3), 1.0
+    if extent < _MIN_EXTENT:
+        raise ValueError(f"the mesh's extent {extent:.3g} is below {_MIN_EXTENT:g}: too small "
+                         "for float32 distances")
+    _, e = math.frexp(extent)           # extent = m * 2**e, m in [0.5, 1)
+    return 0.5 * (lo + hi), math.ldexp(1.0, -e)
+
+
+def _to_frame32(v64, frame):
+    off, s = frame
+    if s == 1.0 and not off.any():
+        return np.ascontiguousarray(v64, dtype=np.float32)
+    return np.ascontiguousarray((v64 - off) * s, dtype=np.float32)
+
+
+def _check_interval(tmin, tmax, n):
+    """Model.trace's rule for ``tmin < t < tmax`` (module docstring); float64 arrays or
+    scalars back."""
+    t0 = np.asarray(tmin, dtype=np.float64)
+    t1 = np.asarray(tmax, dtype=np.float64)
+    for name, a in (("tmin", t0), ("tmax", t1)):
+        if a.ndim != 0 and a.shape != (n,):
+            raise ValueError(f"{name} must be a scalar or have shape ({n},) (one per ray), "
+                             f"got shape {a.shape}")
+    if t0.ndim == 0 and not np.isfinite(t0):
+        raise ValueError(f"tmin is {'NaN' if np.isnan(t0) else 'infinite'} ({float(t0)}): "
+                         "tmin must be finite")
+    if t1.ndim == 0 and np.isnan(t1):
+        raise ValueError("tmax is NaN")
+    if t0.ndim == 0 and t1.ndim == 0:
+        if t1 < t0:
+            raise ValueError(f"tmax {float(t1)} is below tmin {float(t0)} (for all {n} rays)")
+        return t0, t1
+    bad = ~np.isfinite(t0) if t0.ndim else np.zeros(n, bool)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(f"{idx.size} ray(s) have a tmin that is NaN or infinite (tmin must "
+                         f"be finite); first at index {int(idx[0])}")
+    with np.errstate(invalid="ignore"):
+        bad = np.broadcast_to(np.isnan(t1) | (t1 < t0), (n,))
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(f"{idx.size} ray(s) have a tmax that is NaN or below tmin; first at "
+                         f"index {int(idx[0])}")
+    return t0, t1
 
 
 def _check_faces(faces, nv):
@@ -100,13 +181,18 @@ class TriangleTracer:
     """Closest-hit / any-hit ray queries against a triangle mesh on the OpenCL device.
 
     ``vertices (V,3)``, ``faces (F,3)`` integer.  ``sort`` and ``stack_size`` are passed to
-    :class:`nif_cl.bvh.Bvh`.  ``F = 0`` is allowed (every ray misses).
+    :class:`nif_cl.bvh.Bvh`.  ``F = 0`` is allowed (every ray misses).  Meshes outside the
+    safe coordinate range are traced in a normalized frame (:attr:`frame`; module
+    docstring, "Scale"); ``max |coord| > 1e30`` or ``0 < extent < 1e-30`` raise
+    ``ValueError``.
     """
 
     def __init__(self, vertices, faces, queue=None, sort="auto", stack_size=_DEFAULT_STACK):
         t0 = time.perf_counter()
         self.queue = q = runtime.get_queue(queue)
-        self.vertices32 = _check_vertices(vertices)
+        v64 = _check_vertices(vertices)
+        self.frame = _frame(v64)
+        self.vertices32 = _to_frame32(v64, self.frame)
         self.faces = _check_faces(faces, self.vertices32.shape[0])
         self.num_vertices = int(self.vertices32.shape[0])
         self.num_triangles = nf = int(self.faces.shape[0])
@@ -147,7 +233,9 @@ class TriangleTracer:
         boxes into the BVH's box buffers, refit the BVH bottom-up, regather the triangles.
         ``sync``: wait and record ``refit_ms``."""
         t0 = time.perf_counter()
-        v32 = _check_vertices(vertices, self.num_vertices)
+        v64 = _check_vertices(vertices, self.num_vertices)
+        self.frame = _frame(v64)
+        v32 = _to_frame32(v64, self.frame)
         self.vertices32 = v32
         q = self.queue
         nf = self.num_triangles
@@ -179,7 +267,17 @@ class TriangleTracer:
     # ------------------------------------------------------------------ queries
     def _launch(self, kernel, origins, directions, tmin, tmax, outs):
         t0 = time.perf_counter()
-        o, d, tmn, smn, tmx, smx = prepare_rays(origins, directions, tmin, tmax)
+        o64 = np.asarray(origins, dtype=np.float64)
+        if o64.ndim != 2 or o64.shape[1] != 3:
+            prepare_rays(origins, directions, tmin, tmax)   # raises the shape error
+        tmin, tmax = _check_interval(tmin, tmax, o64.shape[0])
+        off, s = self.frame
+        if s != 1.0 or off.any():
+            if o64.ndim == 2 and o64.shape[1] == 3:
+                with np.errstate(over="ignore", invalid="ignore"):
+                    o64 = (o64 - off) * s
+            tmin, tmax = tmin * s, tmax * s
+        o, d, tmn, smn, tmx, smx = prepare_rays(o64, directions, tmin, tmax)
         n = o.shape[0]
         q = self.queue
         t1 = time.perf_counter()
@@ -217,6 +315,9 @@ class TriangleTracer:
         if n == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32)
         t, tri, bary = self._finish(outs, t0, t1)
+        s = self.frame[1]
+        if s != 1.0:
+            t = (t.astype(np.float64) / s).astype(np.float32)   # exact: s is a power of 2
         return t, tri, bary
 
     def occluded(self, origins, directions, tmin=0.0, tmax=np.inf):
@@ -359,7 +460,7 @@ def trace_reference(mesh, deformation, theta, origins, directions, tmin=0.0, tma
     if Vd.shape != V.shape:
         raise ValueError(f"deformation.forward returned shape {Vd.shape}, expected {V.shape}")
     Fi = _check_faces(F, V.shape[0])
-    tracer = _cached_tracer(mesh, _check_vertices(Vd), Fi, queue, rebuild)
+    tracer = _cached_tracer(mesh, _check_vertices(Vd), Fi, queue, rebuild)  # float64
     t, tri, bary = tracer.intersect(origins, directions, tmin, tmax)
     n = t.shape[0]
     hit = tri >= 0

@@ -64,13 +64,37 @@ __all__ = ["TrainConfig", "TrainReport", "train", "TrainingDivergedError",
 VALIDATION_STREAM = 0x7A11_DA7E
 
 
+#: Largest sizes :class:`TrainConfig` accepts (memory is allocated in proportion to them).
+MAX_SIZES = {
+    "batch_size": 1 << 21,   # 2 097 152 samples, 128 x the default
+    "val_rays": 1 << 22,     # 4 194 304 rays per validation pose
+    "n_val_poses": 1024,
+}
+_SIZE_REASONS = {
+    "batch_size": "each step holds the whole batch's inputs, activations and gradients, "
+                  "a few KB a sample, on the device",
+    "val_rays": "the validation rays, their references and traversals stay in memory "
+                "for the whole run",
+    "n_val_poses": "every validation pose keeps its rays and references for the whole run",
+}
+
+
+def _real(v) -> bool:
+    """A real number (Python or numpy), not a bool."""
+    return (isinstance(v, (int, float, np.integer, np.floating))
+            and not isinstance(v, (bool, np.bool_)))
+
+
 class TrainingDivergedError(RuntimeError):
     """Training kept diverging after the allowed number of restores."""
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Trainer configuration (module docstring)."""
+    """Trainer configuration (module docstring).  Integer fields take Python or numpy
+    integers, float fields any real number (numpy scalars included); both are stored as
+    Python numbers.  ``batch_size``, ``val_rays`` and ``n_val_poses`` are bounded by
+    :data:`MAX_SIZES`; a larger value raises ``ValueError`` naming it and the bound."""
 
     steps: int = 2000
     batch_size: int = 16384
@@ -91,27 +115,38 @@ class TrainConfig:
     loss_limit: float | None = 1e6
 
     def __post_init__(self):
+        # numpy scalars are accepted wherever ints / floats are, and stored as Python
+        # numbers (so to_dict() stays JSON-serializable, e.g. in a model file)
         for name, lo in (("steps", 0), ("batch_size", 1), ("seed", 0), ("validate_every", 0),
                          ("n_val_poses", 0), ("val_rays", 1), ("checkpoint_every", 1),
                          ("snapshot_every", 1), ("max_recoveries", 0)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= {lo}, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        for name, hi in MAX_SIZES.items():
+            v = getattr(self, name)
+            if v > hi:
+                raise ValueError(f"TrainConfig.{name} = {v} is too large: at most {hi} "
+                                 f"(nif_cl.train.MAX_SIZES; {_SIZE_REASONS[name]})")
         if not isinstance(self.dataset, DatasetConfig):
             raise ValueError("TrainConfig.dataset must be a DatasetConfig")
         f = self.divergence_lr_factor
-        if not isinstance(f, (int, float)) or not 0 < f < 1:
+        if not _real(f) or not 0 < f < 1:
             raise ValueError(f"TrainConfig.divergence_lr_factor must be in (0, 1), got {f!r}")
-        if self.loss_limit is not None and not (
-                isinstance(self.loss_limit, (int, float)) and not isinstance(self.loss_limit, bool)
-                and math.isfinite(self.loss_limit) and self.loss_limit > 0):
-            raise ValueError(f"TrainConfig.loss_limit must be a finite number > 0 or None, "
-                             f"got {self.loss_limit!r}")
-        if self.learning_rate is not None and not (
-                isinstance(self.learning_rate, (int, float)) and
-                math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(f"TrainConfig.learning_rate must be a finite number > 0 or None, "
-                             f"got {self.learning_rate!r}")
+        object.__setattr__(self, "divergence_lr_factor", float(f))
+        if self.loss_limit is not None:
+            if not (_real(self.loss_limit) and math.isfinite(self.loss_limit)
+                    and self.loss_limit > 0):
+                raise ValueError(f"TrainConfig.loss_limit must be a finite number > 0 or None, "
+                                 f"got {self.loss_limit!r}")
+            object.__setattr__(self, "loss_limit", float(self.loss_limit))
+        if self.learning_rate is not None:
+            if not (_real(self.learning_rate) and math.isfinite(self.learning_rate)
+                    and self.learning_rate > 0):
+                raise ValueError(f"TrainConfig.learning_rate must be a finite number > 0 or "
+                                 f"None, got {self.learning_rate!r}")
+            object.__setattr__(self, "learning_rate", float(self.learning_rate))
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

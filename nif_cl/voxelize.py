@@ -33,17 +33,79 @@ Choices made here where the paper and DESIGN are silent:
   consistently oriented meshes).  ``solid=True`` additionally marks as occupied every voxel
   whose *centre* has winding number > 0.5 (the interior); such voxels carry empty triangle
   lists.  Both default to ``False``: the default grid is a surface shell.
+* **Memory bound.** Before allocating anything, :func:`voxelize` and :func:`corner_inside`
+  estimate the memory of their arrays that grow with ``R^3`` (:func:`memory_estimate`:
+  about 6 bytes a voxel for the occupancy and the index map, 48 more a voxel with
+  ``solid`` and 48 a corner with ``inside`` for the winding-number queries; measured
+  within 10 % on the default scene at ``R = 256``) and raise
+  :class:`VoxelizeMemoryError` (a ``MemoryError`` and a ``ValueError``) naming the
+  estimate and the limit in GiB when it exceeds :data:`MEMORY_FRACTION` (0.8) of the
+  physical memory (or of the cgroup memory limit, when lower).  At the largest
+  resolution, ``R = 2048``, a surface grid needs about 48 GiB.
 """
 from __future__ import annotations
 
 import numpy as np
 
 __all__ = ["VoxelGrid", "voxelize", "as_vertices_faces", "triangle_box_overlap",
-           "winding_number", "corner_inside"]
+           "winding_number", "corner_inside", "memory_estimate", "VoxelizeMemoryError",
+           "MEMORY_FRACTION"]
 
 DEFAULT_EPS = 1e-9
 DEFAULT_CHUNK_PAIRS = 1 << 16
 _BOUNDS_TOL = 1e-12
+#: :func:`voxelize` refuses a grid whose estimated arrays exceed this fraction of memory.
+MEMORY_FRACTION = 0.8
+
+
+class VoxelizeMemoryError(MemoryError, ValueError):
+    """The grid asked for would not fit in memory (raised before allocating it)."""
+
+
+def _physical_memory():
+    """Bytes of physical memory (the cgroup v2 limit when it is lower); None if unknown."""
+    import os
+
+    total = None
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f:
+            v = f.read().strip()
+        if v.isdigit():
+            total = int(v) if total is None else min(total, int(v))
+    except OSError:
+        pass
+    return total
+
+
+def memory_estimate(resolution, *, solid=False, inside=False) -> int:
+    """Estimated peak bytes of :func:`voxelize`'s arrays that grow with ``R^3`` (module
+    docstring; the triangle lists, which grow with the surface, come on top)."""
+    R = int(resolution)
+    cells, corners = R ** 3, (R + 1) ** 3
+    b = 6 * cells                         # occupancy (bool) + index_of (int32) + slack
+    if solid and inside:
+        b += 24 * cells + 48 * corners    # kept voxel-centre queries + corner queries
+    elif solid:
+        b += 48 * cells                   # meshgrid + stacked queries + winding numbers
+    elif inside:
+        b += 48 * corners
+    return b
+
+
+def _check_memory(nbytes, what):
+    total = _physical_memory()
+    if total is None:
+        return
+    limit = MEMORY_FRACTION * total
+    if nbytes > limit:
+        raise VoxelizeMemoryError(
+            f"{what} needs about {nbytes / 2**30:.1f} GiB, more than the limit of "
+            f"{limit / 2**30:.1f} GiB ({MEMORY_FRACTION:g} of {total / 2**30:.1f} GiB of "
+            "memory); use a lower resolution")
 
 
 # --------------------------------------------------------------------------- input checks
@@ -217,6 +279,7 @@ def winding_number(mesh, points):
 def corner_inside(mesh, resolution):
     """``(R+1,R+1,R+1)`` bool: grid corner ``(i,j,k)/R`` has winding number > 0.5."""
     R = _check_resolution(resolution)
+    _check_memory(48 * (R + 1) ** 3, f"corner_inside at resolution {R}")
     g = np.arange(R + 1, dtype=np.float64) / R
     Q = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
     return (winding_number(mesh, Q) > 0.5).reshape(R + 1, R + 1, R + 1)
@@ -383,7 +446,9 @@ def voxelize(mesh, resolution, *, eps: float = DEFAULT_EPS, solid: bool = False,
     interior voxels (winding number of the centre > 0.5, empty triangle lists);
     ``inside`` stores ``corner_inside``; ``chunk_pairs`` bounds the number of
     triangle–voxel candidate pairs tested at once (temporaries ≈ 450 bytes a pair, about
-    30 MB at the default; smaller chunks were also faster in the benchmark).
+    30 MB at the default; smaller chunks were also faster in the benchmark).  A grid whose
+    estimated memory is too large raises :class:`VoxelizeMemoryError` before anything is
+    allocated (module docstring, "Memory bound").
     """
     R = _check_resolution(resolution)
     V, F = as_vertices_faces(mesh)
@@ -393,6 +458,9 @@ def voxelize(mesh, resolution, *, eps: float = DEFAULT_EPS, solid: bool = False,
         raise ValueError(f"eps must be finite, >= 0 and well below a voxel, got {eps}")
     if int(chunk_pairs) < 1:
         raise ValueError(f"chunk_pairs must be >= 1, got {chunk_pairs}")
+    _check_memory(memory_estimate(R, solid=solid, inside=inside),
+                  f"voxelize at resolution {R}" + (" (solid)" if solid else "")
+                  + (" (inside)" if inside else ""))
     P = V[F] * R  # (F,3,3) grid units
     key = _overlap_pairs(P, R, eps * R, chunk_pairs)
     nF = F.shape[0]

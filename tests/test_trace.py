@@ -198,8 +198,10 @@ def test_occluded_matches_intersect_and_interval_is_honoured(queue):
     t3, tri3, _ = tr.intersect(o, d, 0.5, tmax)
     assert np.array_equal(tr.occluded(o, d, 0.5, tmax), tri3 >= 0)
     assert (t3[tri3 >= 0] < tmax[tri3 >= 0]).all() and (t3[tri3 >= 0] > 0.5).all()
-    # an empty interval misses
-    assert not tr.occluded(o, d, 2.0, 1.0).any()
+    # an empty interval misses; tmax below tmin is an error (Model.trace's rule)
+    assert not tr.occluded(o, d, 2.0, 2.0).any()
+    with pytest.raises(ValueError, match="below tmin"):
+        tr.occluded(o, d, 2.0, 1.0)
 
 
 def test_rays_starting_inside_a_closed_mesh_hit_it(queue):
