@@ -540,7 +540,127 @@ inline float trav_closest(__global const float4 *root, __global const float4 *pa
     return t_best;
 }
 
-/* One query: returns 1 and fills *hit when an event exists. */
+/* ------------------------------------------------------------------ 4-wide BVH */
+
+#ifndef TRAV_BVH_WIDE
+#define TRAV_BVH_WIDE 1          /* 1: queries walk the 4-wide records of pack_wide */
+#endif
+#ifndef TRAV_WIDE_STACK
+#define TRAV_WIDE_STACK 96       /* <= 31 wide levels x 3 pushes (see trav_closest_wide) */
+#endif
+#define TRAV_WIDE_EMPTY 0x7fffffff
+/* float4 per binary internal node of the `packed` records, per pose */
+#if TRAV_BVH_WIDE
+#define TRAV_PACK_STRIDE 8
+#else
+#define TRAV_PACK_STRIDE 4
+#endif
+
+/* Closest-event traversal of one pose's BVH through its 4-wide records (pack_wide, after
+ * every refit/rebuild): binary internal node k's record wide[8k .. 8k+7] holds, as
+ * structure of arrays, the boxes of up to 4 nodes -- k's children, an internal child
+ * replaced by its own two children -- lo.x, lo.y, lo.z, hi.x, hi.y, hi.z (one float4 each:
+ * lane j = slot j), then the slots' ids (as int: an internal node's index, whose own record
+ * continues the walk, ~primitive for a leaf, TRAV_WIDE_EMPTY for an unused slot).  One
+ * float4 slab test serves the 4 boxes, with the arithmetic of bvh_box_hit lane by lane (the
+ * same conservative boxes).  Leaves are tested in place in slot order; internal hits are
+ * visited nearest entry first, the others pushed far-first; a popped entry is skipped only
+ * when its entry lies strictly beyond the best key.  The answer is the smallest (key, voxel)
+ * over the voxels whose boxes the ray enters, as with the binary walk; only ties within the
+ * snapping tolerance (query_voxel's conservative early rejects depend on the order) may
+ * resolve to another voxel.  A path has at most 31 wide levels (62 binary ones, see
+ * bvh_traverse.h) and each visit pushes at most 3 entries: TRAV_WIDE_STACK = 96 cannot
+ * overflow; *status |= BVH_STATUS_OVERFLOW if it did. */
+inline float trav_closest_wide(__global const float4 *root, __global const float4 *wide,
+                               const int num_prims, const float tmin, const float tmax,
+                               const QPayload *q, QHit *hit, int *status,
+                               __global const float *corners, __global const uchar *skip)
+{
+    if (num_prims <= 0) return INFINITY;
+    const float4 root_lo = root[0], root_hi = root[1];
+    const BvhBoxRay br = bvh_box_ray(q->ray.o, q->ray.d, root_lo, root_hi);
+    float t_best = INFINITY;
+    float t_cut = tmax;
+    float t_enter;
+    if (!bvh_box_hit(root_lo, root_hi, &br, tmin, t_cut, &t_enter)) return INFINITY;
+    if (num_prims == 1) {
+        const float t = query_voxel(as_int(root_lo.w), t_cut, q, hit, corners, skip);
+        return t < t_cut ? t : INFINITY;
+    }
+    int stack_node[TRAV_WIDE_STACK];
+    float stack_t[TRAV_WIDE_STACK];
+    int sp = 0;
+    int node = 0;
+    const float4 olx = (float4)(br.org_lo.x), oly = (float4)(br.org_lo.y), olz = (float4)(br.org_lo.z);
+    const float4 ohx = (float4)(br.org_hi.x), ohy = (float4)(br.org_hi.y), ohz = (float4)(br.org_hi.z);
+    const float4 ivx = (float4)(br.inv.x), ivy = (float4)(br.inv.y), ivz = (float4)(br.inv.z);
+    const float4 tmin4 = (float4)(tmin);
+    for (;;) {
+        __global const float4 *rec = wide + 8 * (size_t)node;
+        const float4 ax = (rec[0] - olx) * ivx, bx = (rec[3] - ohx) * ivx;
+        const float4 ay = (rec[1] - oly) * ivy, by = (rec[4] - ohy) * ivy;
+        const float4 az = (rec[2] - olz) * ivz, bz = (rec[5] - ohz) * ivz;
+        const int4 ch = as_int4(rec[6]);
+        float4 tn = BVH_MAXF(BVH_MAXF(BVH_MINF(ax, bx), BVH_MINF(ay, by)), BVH_MINF(az, bz));
+        float4 tf = BVH_MINF(BVH_MINF(BVH_MAXF(ax, bx), BVH_MAXF(ay, by)), BVH_MAXF(az, bz));
+        tn = BVH_MAXF(tn, tmin4);
+        tf = BVH_MINF(tf, (float4)(t_cut));
+        const int4 hm = (tn <= tf) & (ch != (int4)(TRAV_WIDE_EMPTY));
+        const float tv[4] = {tn.x, tn.y, tn.z, tn.w};
+        const int cv[4] = {ch.x, ch.y, ch.z, ch.w};
+        const int hv[4] = {hm.x, hm.y, hm.z, hm.w};
+        /* the hit slots sorted by entry (insertion; ties keep slot order) */
+        int on[4];
+        float ot[4];
+        int no = 0;
+        for (int j = 0; j < 4; ++j) {
+            if (!hv[j]) continue;
+            int k = no;
+            while (k > 0 && ot[k - 1] > tv[j]) { ot[k] = ot[k - 1]; on[k] = on[k - 1]; --k; }
+            ot[k] = tv[j];
+            on[k] = cv[j];
+            ++no;
+        }
+        /* nearest first: leaves tested in place, internal nodes still in reach kept */
+        int cn[4];
+        float ct[4];
+        int nc = 0;
+        for (int k = 0; k < no; ++k) {
+            if (!(ot[k] <= t_cut)) break;
+            if (on[k] < 0) {
+                const float t = query_voxel(~on[k], t_cut, q, hit, corners, skip);
+                if (t < t_cut) { t_cut = t; t_best = t; }
+            } else {
+                ct[nc] = ot[k];
+                cn[nc] = on[k];
+                ++nc;
+            }
+        }
+        int next = -1;
+        if (nc > 0) {
+            next = cn[0];
+            for (int k = nc - 1; k >= 1; --k) {
+                if (sp < TRAV_WIDE_STACK) {
+                    stack_node[sp] = cn[k];
+                    stack_t[sp] = ct[k];
+                    ++sp;
+                } else {
+                    *status |= BVH_STATUS_OVERFLOW;
+                }
+            }
+        }
+        while (next < 0 && sp > 0) {
+            --sp;
+            if (stack_t[sp] <= t_cut) next = stack_node[sp];
+        }
+        if (next < 0) break;
+        node = next;
+    }
+    return t_best;
+}
+
+/* One query: returns 1 and fills *hit when an event exists.  `packed` holds the pose's
+ * 4-wide records (TRAV_BVH_WIDE, pack_wide) or binary child-box records (pack_nodes). */
 inline int trav_query(const TRay *r, const float c, __global const float4 *nodes,
                       __global const float4 *packed, const int N,
                       __global const float *corners, __global const uchar *skip, QHit *hit,
@@ -555,7 +675,11 @@ inline int trav_query(const TRay *r, const float c, __global const float4 *nodes
     hit->tri = -1;
     hit->kind = 0;
     const float tq = r->tmax < INFINITY ? r->tmax + trav_eps(r, r->tmax) : INFINITY;
+#if TRAV_BVH_WIDE
+    trav_closest_wide(nodes, packed, N, c - q.e, tq, &q, hit, bst, corners, skip);
+#else
     trav_closest(nodes, packed, N, c - q.e, tq, &q, hit, bst, corners, skip);
+#endif
     return hit->voxel >= 0;
 }
 

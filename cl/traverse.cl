@@ -13,8 +13,9 @@
  *   skip     uchar[B*N]      1: voxel treated as empty in pose b (inverted voxels)
  *   nodes    float4[B*2*(2N-1)]  one BVH per pose (layout: cl/bvh.cl); leaves hold
  *                            occupied indices
- *   packed   float4[B*4*(N-1)]   the same trees as child-box records (pack_nodes), walked by
- *                            trav_closest
+ *   packed   float4[B*8*(N-1)]   the same trees as 4-wide records (pack_wide), walked by
+ *                            trav_closest_wide; with TRAV_BVH_WIDE=0 float4[B*4*(N-1)]
+ *                            binary child-box records (pack_nodes), walked by trav_closest
  *   rays     org/dir float[3n] (|dir| = 1), tmin/tmax float[n] (stride 0: one value),
  *            pose int[n] (stride 0: one value)
  * Outputs per ray i, slot k < S at i*S + k: voxel int, t0/t1 float, r0/r1 float[3],
@@ -69,6 +70,53 @@ __kernel void pack_nodes(__global const float4 *nodes, const int N, const int po
     }
 }
 
+/* The 4-wide records of one pose's BVH for trav_closest_wide (cl/hexahedron.h), into pose
+ * `pose`'s part of wide_all (8 float4 per binary internal node k < N-1): the slots are k's
+ * children, an internal child replaced by its two children (so up to 4), their boxes as
+ * lo.x, lo.y, lo.z, hi.x, hi.y, hi.z lanes, then their ids (internal index, ~primitive for
+ * a leaf, TRAV_WIDE_EMPTY), then a zero pad. */
+__kernel void pack_wide(__global const float4 *nodes, const int N, const int pose,
+                        __global float4 *wide_all)
+{
+    const int k = get_global_id(0);
+    if (k >= N - 1) return;
+    __global float4 *w = wide_all + (size_t)pose * (size_t)(8 * (N - 1)) + 8 * (size_t)k;
+    const int first_leaf = N - 1;
+    int slot[4];
+    int ns = 0;
+    for (int s = 0; s < 2; ++s) {
+        const int g = as_int(nodes[2 * k + s].w);
+        if (g < first_leaf) {
+            slot[ns++] = as_int(nodes[2 * g].w);
+            slot[ns++] = as_int(nodes[2 * g + 1].w);
+        } else {
+            slot[ns++] = g;
+        }
+    }
+    float lx[4], ly[4], lz[4], hx[4], hy[4], hz[4];
+    int id[4];
+    for (int j = 0; j < 4; ++j) {
+        if (j < ns) {
+            const int g = slot[j];
+            const float4 lo = nodes[2 * g], hi = nodes[2 * g + 1];
+            lx[j] = lo.x; ly[j] = lo.y; lz[j] = lo.z;
+            hx[j] = hi.x; hy[j] = hi.y; hz[j] = hi.z;
+            id[j] = g >= first_leaf ? ~as_int(lo.w) : g;
+        } else {
+            lx[j] = ly[j] = lz[j] = hx[j] = hy[j] = hz[j] = 0.0f;
+            id[j] = TRAV_WIDE_EMPTY;
+        }
+    }
+    w[0] = (float4)(lx[0], lx[1], lx[2], lx[3]);
+    w[1] = (float4)(ly[0], ly[1], ly[2], ly[3]);
+    w[2] = (float4)(lz[0], lz[1], lz[2], lz[3]);
+    w[3] = (float4)(hx[0], hx[1], hx[2], hx[3]);
+    w[4] = (float4)(hy[0], hy[1], hy[2], hy[3]);
+    w[5] = (float4)(hz[0], hz[1], hz[2], hz[3]);
+    w[6] = as_float4((int4)(id[0], id[1], id[2], id[3]));
+    w[7] = (float4)(0.0f);
+}
+
 __kernel void traverse(const int nrays, const int S, const int max_steps, const int N,
                        const int R, __global const float *corners, __global const int *nbr, __global const int *occ,
                        __global const uchar *skip, __global const float4 *nodes,
@@ -96,7 +144,7 @@ __kernel void traverse(const int nrays, const int S, const int max_steps, const 
     __global const float *cb = corners + (size_t)pose * (size_t)N * 24;
     __global const uchar *sb = skip + (size_t)pose * (size_t)N;
     __global const float4 *nb = nodes + (size_t)pose * (size_t)(2 * (2 * N - 1));
-    __global const float4 *pb = packed + (size_t)pose * (size_t)(4 * (N - 1));
+    __global const float4 *pb = packed + (size_t)pose * (size_t)(TRAV_PACK_STRIDE * (N - 1));
     const float tmin = tmins[i * tmin_stride];
     const float tmax = tmaxs[i * tmax_stride];
     const TRay r = trav_setup(TRAV_LD3(i, origins), TRAV_LD3(i, dirs), tmax);
@@ -167,7 +215,7 @@ __kernel void replay_queries(const int nrays, const int N,
     __global const float *cb = corners + (size_t)pose * (size_t)N * 24;
     __global const uchar *sb = skip + (size_t)pose * (size_t)N;
     __global const float4 *nb = nodes + (size_t)pose * (size_t)(2 * (2 * N - 1));
-    __global const float4 *pb = packed + (size_t)pose * (size_t)(4 * (N - 1));
+    __global const float4 *pb = packed + (size_t)pose * (size_t)(TRAV_PACK_STRIDE * (N - 1));
     const TRay r = trav_setup(TRAV_LD3(i, origins), TRAV_LD3(i, dirs), tmaxs[i * tmax_stride]);
     const int m = nq[i] < qcap ? nq[i] : qcap;
     int sum = 0, bst = 0;

@@ -90,8 +90,9 @@ class QueryEngine:
         info = runtime.device_info(q)
         self.double = bool(info.has_fp64 and not force_float)
         self.real = np.float64 if self.double else np.float32
-        defines = {"QUERY_K": self.K, "QUERY_DIST_REST": int(distance_space == "rest"),
-                   "QUERY_NORMAL_REST": int(normal_space == "rest")}
+        defines = dict(getattr(traverser, "defines", {}))   # the traversal's own knobs
+        defines.update({"QUERY_K": self.K, "QUERY_DIST_REST": int(distance_space == "rest"),
+                        "QUERY_NORMAL_REST": int(normal_space == "rest")})
         if force_float:
             defines["QUERY_FORCE_FLOAT"] = 1
         prg = runtime.build_program(q, "query.cl", defines)

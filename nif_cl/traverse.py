@@ -232,11 +232,15 @@ class Traverser:
     voxels are empty for that pose), ``eps_rel`` the relative tolerance of the rules (default
     ``1e-5``, see :mod:`nif_cl.reference.traverse`), ``local_size`` work-group size of the
     traversal kernel (default 64, clamped to the device's limits), ``tree`` the per-pose BVH
-    update (``"rebuild"``, default, or ``"refit"``; see the module docstring).
+    update (``"rebuild"``, default, or ``"refit"``; see the module docstring), ``bvh_width``
+    the node width the BVH queries walk (4, default: 4-wide records, one float4 slab test
+    for 4 boxes, ``pack_wide``; 2: the binary child-box records, ``pack_nodes``).  Both find
+    the same segments except where two voxels' events tie within the snapping tolerance.
     """
 
     def __init__(self, voxels, queue=None, *, max_segments=32, max_steps=None,
-                 allow_inverted=False, eps_rel=ref.EPS_REL, local_size=64, tree="rebuild"):
+                 allow_inverted=False, eps_rel=ref.EPS_REL, local_size=64, tree="rebuild",
+                 bvh_width=4):
         for name in ("resolution", "occupied", "index_of"):
             if not hasattr(voxels, name):
                 raise TypeError(f"voxels must be a VoxelGrid (missing .{name})")
@@ -261,14 +265,20 @@ class Traverser:
         self.n_occupied = N = self.cids.shape[0]
         self.n_corners = self.rest_corners.shape[0]
         q = self.queue
-        defines = {}
+        if bvh_width not in (2, 4):
+            raise ValueError(f"bvh_width must be 2 or 4, got {bvh_width!r}")
+        self.bvh_width = int(bvh_width)
+        defines = {"TRAV_BVH_WIDE": int(self.bvh_width == 4)}
         if self.eps_rel != ref.EPS_REL:
             defines["TRAV_EPS_REL"] = float(np.float32(self.eps_rel))
+        #: the -D defines of the traversal machinery (cl/hexahedron.h): a kernel that walks
+        #: this traverser's buffers (the query engine's) must be built with them
+        self.defines = dict(defines)
         self.program = runtime.build_program(q, "traverse.cl", defines)
         self._k_trav = self.program.kernel("traverse")
         self._k_boxes = self.program.kernel("voxel_boxes")
         self._k_replay = self.program.kernel("replay_queries")
-        self._k_pack = self.program.kernel("pack_nodes")
+        self._k_pack = self.program.kernel("pack_wide" if self.bvh_width == 4 else "pack_nodes")
         info = runtime.device_info(q)
         kmax = self._k_trav.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
                                                 q.device)
@@ -376,7 +386,10 @@ class Traverser:
         per = 8 * (2 * N - 1)
         self._d_nodes = cla.empty(q, B * per, np.float32)
         # child-box records for the traversal kernel (pack_nodes in cl/traverse.cl)
-        self._d_packed = cla.empty(q, max(1, B * 16 * (N - 1)), np.float32)
+        # 4-wide records (pack_wide: 8 float4 per binary internal node) or binary child-box
+        # records (pack_nodes: 4 float4)
+        self._d_packed = cla.empty(q, max(1, B * (32 if self.bvh_width == 4 else 16) * (N - 1)),
+                                   np.float32)
         ls = 64
         g = runtime.round_up(N, ls)
         gp = runtime.round_up(max(N - 1, 1), ls)

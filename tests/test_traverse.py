@@ -661,3 +661,33 @@ def test_bad_arguments(voxel_grids):
         Traverser(vox, max_segments=0)
     with pytest.raises(ValueError, match="non-finite"):
         tr.set_poses(deform.Twist(), [[np.nan]])
+
+
+def test_pack_wide_equals_twin_and_widths_agree(voxel_grids):
+    """pack_wide's 4-wide records equal the twin (reference.bvh.pack_wide) exactly, and the
+    4-wide and binary BVH walks give the same segments: both find the smallest (key, voxel)
+    event; they may differ only where two voxels' events tie within the snapping tolerance
+    (the conservative early rejects depend on the visiting order), which these rays do not
+    hit (0 differences observed here and on 262 k bench rays): exact equality."""
+    from nif_cl.reference import bvh as rb
+
+    vox = voxel_grids[32]
+    fam = deform.Twist()
+    theta = np.array([1.7])
+    grid = DeformedGrid(vox, fam, theta)
+    o, d, tmin, tmax, kind = make_rays(grid, 20000, np.random.default_rng(12))
+    w4 = Traverser(vox, max_segments=64).set_pose(fam, theta)
+    w2 = Traverser(vox, max_segments=64, bvh_width=2).set_pose(fam, theta)
+    N = w4.n_occupied
+    rec = w4._d_packed.get().reshape(N - 1, 8, 4)
+    boxes, ids = rb.pack_wide(w4.bvh.nodes.get(), N)
+    assert np.array_equal(rec[:, :6], boxes)
+    assert np.array_equal(rec[:, 6].view(np.int32), ids)
+    assert (rec[:, 7] == 0).all()
+    a = w4.traverse(o, d, tmin, tmax).get()
+    b = w2.traverse(o, d, tmin, tmax).get()
+    for name in ("count", "status", "voxel", "t0", "t1", "r0", "r1", "entry_face",
+                 "exit_face", "n_queries", "n_steps"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    with pytest.raises(ValueError, match="bvh_width"):
+        Traverser(vox, bvh_width=8)

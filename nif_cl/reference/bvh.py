@@ -403,3 +403,35 @@ def closest_box(lower, upper, origins, directions, tmin=0.0, tmax=np.inf):
     t = tt[np.arange(n), prim]
     prim = np.where(np.isfinite(t), prim, -1)
     return t, prim
+
+
+WIDE_EMPTY = 0x7FFFFFFF
+
+
+def pack_wide(nodes, n):
+    """Float64/int twin of ``cl/traverse.cl``'s ``pack_wide``: the 4-wide records of a tree
+    with ``n >= 2`` primitives from its node array ``nodes (2*(2n-1), 4)`` float32 (the
+    ``cl/bvh.cl`` layout: node k at rows 2k, 2k+1, the children / primitive as int bits in
+    column 3).  Returns ``(boxes (n-1, 6, 4) float32, ids (n-1, 4) int32)``: for binary
+    internal node k, slot j's lo.x, lo.y, lo.z, hi.x, hi.y, hi.z and its id (internal node
+    index, ``~primitive`` for a leaf, :data:`WIDE_EMPTY`), the slots being k's children with
+    an internal child replaced by its two children."""
+    nd = np.asarray(nodes, dtype=np.float32).reshape(-1, 4)
+    bits = nd.view(np.int32)
+    first_leaf = n - 1
+    boxes = np.zeros((n - 1, 6, 4), np.float32)
+    ids = np.full((n - 1, 4), WIDE_EMPTY, np.int32)
+    for k in range(n - 1):
+        slots = []
+        for s in range(2):
+            g = int(bits[2 * k + s, 3])
+            if g < first_leaf:
+                slots += [int(bits[2 * g, 3]), int(bits[2 * g + 1, 3])]
+            else:
+                slots.append(g)
+        for j, g in enumerate(slots):
+            lo, hi = nd[2 * g, :3], nd[2 * g + 1, :3]
+            boxes[k, :3, j] = lo
+            boxes[k, 3:, j] = hi
+            ids[k, j] = ~int(bits[2 * g, 3]) if g >= first_leaf else g
+    return boxes, ids
