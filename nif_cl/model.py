@@ -90,7 +90,7 @@ from .voxelize import VoxelGrid, voxelize
 from .windows import DISTANCE_SPACES, NORMAL_SPACES
 
 __all__ = ["PRESETS", "ModelConfig", "preset", "Model", "ModelFileError", "FORMAT_VERSION",
-           "MAGIC"]
+           "MAGIC", "PoseOutsideBoxError", "UnrepresentablePoseError"]
 
 PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
 FORMAT_VERSION = 1
@@ -101,6 +101,14 @@ _DIGEST = 32
 
 class ModelFileError(ValueError):
     """A model file that is not one, is truncated or corrupt, or does not match this code."""
+
+
+class PoseOutsideBoxError(ValueError):
+    """A pose outside its family's parameter box, with ``Model.pose_outside_box = "raise"``."""
+
+
+class UnrepresentablePoseError(ValueError):
+    """A pose whose deformation bends more within one voxel than the voxels can follow."""
 
 
 def _is_int(v):
@@ -120,8 +128,9 @@ class ModelConfig:
                          set from ``K`` and the mesh by :meth:`resolved_field`.
     static_pose:         train on one pose only (``lsnif-static``).
     preset:              the preset's name, or None.
-    max_segments:        traversal slots per ray at inference (rounded up to a multiple of
-                         ``K``; longer rays are resumed; default 32).
+    max_segments:        segment slots per ray of the model's :class:`Traverser`
+                         (``traverser()``, rounded up to a multiple of ``K``; default 32);
+                         the query engine walks rays window by window and needs no slots.
     """
 
     resolution: int = 32
@@ -362,18 +371,77 @@ class Model:
             raise ValueError(f"theta must be finite, got {th.tolist()}")
         return th
 
+    #: what a pose outside the family's parameter box does (the box poses are trained on):
+    #: ``"warn"`` (default: a RuntimeWarning naming the parameters), ``"raise"``
+    #: (:class:`PoseOutsideBoxError`) or ``"ignore"``; set it on the class or on one model
+    pose_outside_box = "warn"
+    #: a pose whose deformation the model's voxels cannot represent raises
+    #: :class:`UnrepresentablePoseError`: when, in some occupied voxel, the deformation's
+    #: first-order (Jacobian) map at the voxel centre misses the deformed corners by more
+    #: than this fraction of the voxel's first-order size (measured on the bunny at R = 32:
+    #: twist 2 rad 0.025, 6.28 rad (the box) 0.08, 25 rad 0.30, 50 rad 0.55, 1e12 rad 1.0;
+    #: bend 2 rad 0.022; skinning at its box corner 0.028)
+    UNREPRESENTABLE_RATIO = 0.5
+
     def set_pose(self, theta) -> Traverser:
-        """Deform the grid to ``theta`` (cached: the same pose is not set twice)."""
+        """Deform the grid to ``theta`` (cached: the same pose is not set twice).
+
+        A pose outside the family's parameter box warns (:attr:`pose_outside_box`); one the
+        voxels cannot represent (:attr:`UNREPRESENTABLE_RATIO`) raises
+        :class:`UnrepresentablePoseError`; one with inverted voxels raises
+        :class:`~nif_cl.grid.InvertedVoxelsError`."""
         th = self._theta(theta)
         with self._lock:
             tr = self.traverser()
             if self._pose is None or not np.array_equal(self._pose, th):
                 self._pose = None
+                self._check_box(th)
                 tr.set_pose(self.deformation, th)   # raises InvertedVoxelsError
+                vc = tr.voxel_corners.get().reshape(tr.n_occupied, 8, 3).astype(np.float64)
+                self._check_representable(th, vc)
+                self._vc = vc
                 self._pose = th.copy()
-                self._vc = tr.voxel_corners.get().reshape(tr.n_occupied, 8, 3).astype(
-                    np.float64)
         return tr
+
+    def _check_box(self, th):
+        mode = self.pose_outside_box
+        if mode not in ("warn", "raise", "ignore"):
+            raise ValueError(f"Model.pose_outside_box must be 'warn', 'raise' or 'ignore', got "
+                             f"{mode!r}")
+        out = [(p.name, float(v), p.low, p.high) for p, v in zip(self.deformation.parameters, th)
+               if not p.low <= v <= p.high]
+        if not out or mode == "ignore":
+            return
+        msg = (f"pose outside the {self.deformation.name!r} family's parameter box (the poses "
+               "it is trained on): " + ", ".join(f"{n} = {v:.6g} not in [{lo:.6g}, {hi:.6g}]"
+                                                 for n, v, lo, hi in out))
+        if mode == "raise":
+            raise PoseOutsideBoxError(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=4)
+
+    def _check_representable(self, th, vc):
+        R = self.resolution
+        occ = np.asarray(self.voxels.occupied, dtype=np.float64)
+        c = (occ + 0.5) / R
+        local = np.array([[k & 1, (k >> 1) & 1, (k >> 2) & 1] for k in range(8)], np.float64)
+        dx = (local - 0.5) / R                                   # (8, 3) corner - centre
+        with np.errstate(all="ignore"):
+            fc = np.asarray(self.deformation.forward(c, th), dtype=np.float64)
+            J = np.asarray(self.deformation.jacobian(c, th), dtype=np.float64)
+            lin = np.einsum("nij,kj->nki", J, dx)                 # first-order corner offsets
+            err = np.linalg.norm(fc[:, None, :] + lin - vc, axis=2).max(axis=1)
+            size = np.linalg.norm(lin, axis=2).max(axis=1)
+            ratio = err / size
+        bad = ~(ratio <= self.UNREPRESENTABLE_RATIO)              # NaN counts as bad
+        if bad.any():
+            worst = float(np.nanmax(ratio)) if np.isfinite(ratio).any() else float("nan")
+            raise UnrepresentablePoseError(
+                f"pose {th.tolist()} of the {self.deformation.name!r} family cannot be "
+                f"represented by the R = {R} voxels: in {int(bad.sum())} of "
+                f"{ratio.size} occupied voxels the deformation bends by more than one voxel "
+                f"can follow (first-order miss up to {worst:.3g} of the voxel's size, limit "
+                f"{self.UNREPRESENTABLE_RATIO}); use a pose nearer the family's box or a "
+                f"finer resolution")
 
     # ------------------------------------------------------------------ queries
     @staticmethod
@@ -394,8 +462,14 @@ class Model:
         if bad.any():
             raise ValueError(f"{int(bad.sum())} rays have a zero or non-finite direction "
                              f"(first index {int(np.flatnonzero(bad)[0])})")
-        t0 = np.broadcast_to(np.asarray(tmin, dtype=np.float64), (n,))
-        t1 = np.broadcast_to(np.asarray(tmax, dtype=np.float64), (n,))
+        t0 = np.asarray(tmin, dtype=np.float64)
+        t1 = np.asarray(tmax, dtype=np.float64)
+        for name, a in (("tmin", t0), ("tmax", t1)):
+            if a.ndim != 0 and a.shape != (n,):
+                raise ValueError(f"{name} must be a scalar or have shape ({n},) (one per ray), "
+                                 f"got shape {a.shape}")
+        t0 = np.broadcast_to(t0, (n,))
+        t1 = np.broadcast_to(t1, (n,))
         if np.isnan(t0).any() or np.isinf(t0).any():
             raise ValueError("tmin must be finite")
         if np.isnan(t1).any() or (t1 < t0).any():
@@ -421,7 +495,10 @@ class Model:
         o, d, t0, t1 = self._rays(origins, directions, tmin, tmax)
         with self._lock:
             self.set_pose(theta)
+            o, t0, t1, back = self._start_at_tmin(o, d, t0, t1)
             o, t0, t1, shift = self._advance_far_origins(o, d, t0, t1)
+            if back is not None:
+                shift = back if shift is None else shift + back
             eng = self.query_engine()
             eng.chunk = int(chunk)
             out = eng.run(o, d, t0, t1, shade=shade)
@@ -447,6 +524,49 @@ class Model:
             self._engine = e
         return e
 
+    def _padded_box(self):
+        """This pose's deformed-corner box padded by one diagonal: ``(lo, hi, centre,
+        diagonal)``; nothing occupied lies outside it."""
+        vc = self._vc.reshape(-1, 3)
+        lo, hi = vc.min(axis=0), vc.max(axis=0)
+        diag = float(np.linalg.norm(hi - lo)) + 1e-12
+        return lo - diag, hi + diag, 0.5 * (lo + hi), diag
+
+    @staticmethod
+    def _slab_entry(plo, phi, o, d):
+        """``(t_near, t_far)`` of rays ``o + t d`` through the box ``[plo, phi]`` (float64;
+        ``t_near > t_far``: the box is missed)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / d
+            ta, tb = (plo - o) * inv, (phi - o) * inv
+        ta = np.where(np.isnan(ta), -np.inf, ta)      # parallel to a slab and on its plane
+        tb = np.where(np.isnan(tb), -np.inf, tb)
+        return np.minimum(ta, tb).max(axis=1), np.maximum(ta, tb).min(axis=1)
+
+    def _start_at_tmin(self, o, d, t0, t1):
+        """Rays with ``tmin < 0`` start where their interval meets the padded box
+        (:meth:`_padded_box`), in float64: at ``s = max(tmin, t_entry)`` (``o' = o + s d``,
+        interval ``(0, tmax - s)``; ``s`` is added back to the hits' ``t``); one that
+        misses the box gets an empty interval.  The traversal's float32 tolerance grows with
+        the cursor, which starts at ``tmin``: with ``tmin = -1e4`` it saw no voxel at all.
+        Rays with ``tmin >= 0`` are not touched.  Returns ``(o, tmin, tmax, shift or
+        None)``."""
+        neg = t0 < 0.0
+        if not neg.any():
+            return o, t0, t1, None
+        plo, phi, _, _ = self._padded_box()
+        tn, tf = self._slab_entry(plo, phi, o[neg], d[neg])
+        a, b = t0[neg], t1[neg]
+        hit_box = (tn <= tf) & (tf > a) & (tn < b)
+        s = np.where(hit_box, np.maximum(a, tn), 0.0)
+        back = np.zeros(o.shape[0])
+        back[neg] = s
+        t0 = np.array(t0, dtype=np.float64)
+        t1 = np.array(t1, dtype=np.float64)
+        t0[neg] = 0.0          # nothing occupied lies between tmin and the box entry
+        t1[neg] = np.where(hit_box, b - s, 0.0)       # missed: the empty interval (0, 0)
+        return o + back[:, None] * d, t0, t1, back
+
     #: a ray whose origin is farther than this many bounding-box diagonals from the deformed
     #: grid's box is advanced (see :meth:`_advance_far_origins`)
     FAR_ORIGIN_DIAGONALS = 4.0
@@ -463,21 +583,11 @@ class Model:
         added back to the hits' ``t``.  Nothing occupied lies before the entry, so the answer
         is the same ray's; near rays are not touched (bit-identical results).  Returns
         ``(o, tmin, tmax, shift or None)``."""
-        vc = self._vc.reshape(-1, 3)
-        lo, hi = vc.min(axis=0), vc.max(axis=0)
-        diag = float(np.linalg.norm(hi - lo)) + 1e-12
-        c = 0.5 * (lo + hi)
+        plo, phi, c, diag = self._padded_box()
         far = np.linalg.norm(o - c, axis=1) > (0.5 + self.FAR_ORIGIN_DIAGONALS) * diag
         if not far.any():
             return o, t0, t1, None
-        plo, phi = lo - diag, hi + diag
-        of, df = o[far], d[far]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / df
-            ta, tb = (plo - of) * inv, (phi - of) * inv
-        ta = np.where(np.isnan(ta), -np.inf, ta)      # parallel to a slab and on its plane
-        tb = np.where(np.isnan(tb), -np.inf, tb)
-        near_t = np.minimum(ta, tb).max(axis=1)
+        near_t = self._slab_entry(plo, phi, o[far], d[far])[0]
         s = np.where(np.isfinite(near_t) & (near_t > 0.0), near_t, 0.0)
         shift = np.zeros(o.shape[0])
         shift[far] = s

@@ -316,3 +316,55 @@ def test_fast_normals_equal_plain_formula():
     CB = B[pid, vox]   # per-hit corners, indexed 0..m-1
     want2 = ref.rest_to_deformed_normal(n, np.arange(m), p, CB, occ[vox], Rr)
     assert np.array_equal(got2, want2)
+
+
+def test_negative_tmin_hits_behind_the_origin(model):
+    """tmin < 0 (the ray extends behind its origin): the answer is that of the ray started at
+    o + tmin d with tmin = 0, t shifted by tmin — also for tmin = -1e4, where every ray used
+    to miss (the float32 tolerance grew with the cursor).  Hits equal; t within 1e-9
+    relative (float64 origin shifts), normals within float32-rounding effects."""
+    rng = np.random.default_rng(26)
+    theta = np.array([0.5])
+    o, d, _ = rays_for(model, theta, 3000, rng, mix=(1.0, 0.0, 0.0))
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    base = model.trace(o, d, theta)
+    assert base["hit"].sum() > 100
+    for back in (3.0, 1e4, 1e7):
+        got = model.trace(o + back * d, d, theta, tmin=-back)
+        assert np.array_equal(got["hit"], base["hit"]), back
+        h = base["hit"]
+        assert np.allclose(got["t"][h] + back, base["t"][h], rtol=1e-9, atol=1e-9 * back), back
+        assert np.array_equal(got["material"], base["material"])
+        # the shifted origin rounds to another float32 point (1e-7): segments and rest points
+        # move by float32 rounding, which this steep random network (tables in +-3) turns
+        # into normal differences up to ~2e-5 (observed): 1e-3
+        assert np.abs(got["normal"] - base["normal"]).max() < 1e-3
+        occ = model.occluded(o + back * d, d, theta, tmin=-back)
+        assert np.array_equal(occ, base["hit"])
+
+
+def test_pose_outside_box_warns_or_raises_and_unrepresentable_raises(mesh):
+    """A twist outside its box (+-2 pi) warns (or raises with pose_outside_box = "raise");
+    one the R = 16 voxels cannot follow (25 rad over the cube: first-order miss 0.6 of a
+    voxel; 1e12 rad: aliasing) raises UnrepresentablePoseError instead of tracing garbage;
+    poses in the box pass silently."""
+    import warnings as _w
+
+    from nif_cl.model import PoseOutsideBoxError, UnrepresentablePoseError
+
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R))
+    o = np.array([[0.5, -2.0, 0.5]])
+    d = np.array([[0.0, 1.0, 0.0]])
+    with _w.catch_warnings():
+        _w.simplefilter("error", RuntimeWarning)
+        m.trace(o, d, np.array([6.0]))
+    with pytest.warns(RuntimeWarning, match="parameter box"):
+        m.trace(o, d, np.array([8.0]))
+    m.pose_outside_box = "raise"
+    with pytest.raises(PoseOutsideBoxError, match="angle"):
+        m.trace(o, d, np.array([9.0]))
+    m.pose_outside_box = "ignore"
+    for bad in (25.0, 1e12, 1e300):
+        with pytest.raises(UnrepresentablePoseError, match="cannot be represented"):
+            m.trace(o, d, np.array([bad]))
+    m.trace(o, d, np.array([1.0]))          # a good pose still works after the errors
