@@ -448,6 +448,11 @@ inline float query_voxel(const int w, const float tmax_cut, const QPayload *q, Q
     float ts;
     int gs, ge;
     if (!hex_interval(&h, q->c + q->e, &ts, &gs, &ge)) return INFINITY;
+    /* an interval that never closes (float32 rounding of a ray nearly in a face's plane:
+     * a leaving hit before an entering one) has no exit, so trav_next would take the
+     * segment for a touch and ask again at the same cursor, in a loop until the step
+     * guard: the query accepts exactly what the exit accepts */
+    if (ge < 0) return INFINITY;
     const int inside = ts <= q->c - q->e;
     const float key = inside ? q->c : (ts < q->c + TRAV_SNAP * q->e ? q->c : ts);
     if (!inside && key > q->ray.tmax) return INFINITY;

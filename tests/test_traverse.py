@@ -691,3 +691,24 @@ def test_pack_wide_equals_twin_and_widths_agree(voxel_grids):
         assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
     with pytest.raises(ValueError, match="bvh_width"):
         Traverser(vox, bvh_width=8)
+
+
+def test_never_closed_interval_is_not_a_query_event():
+    """A ray nearly in a face's plane, aimed at an edge point of the bunny's shell grid under
+    skinning (found by bench/watertight_shell.py): float32 rounding gives voxel 2253 a
+    leaving hit before an entering one, an inside interval that never closes.  The query
+    used to accept it (key snapped to the cursor) while the exit rule rejected it (no
+    closing group), so the ray asked again at the same cursor 571 times until the step
+    guard dropped the rest of it.  Now the query accepts only closed intervals, as the exit
+    does: status 0, 2 queries, the segments of the float64 twin's path."""
+    from nif_cl import data
+
+    mesh, _ = data.load("bunny").normalized(32)
+    vox = voxelize(mesh, 32)
+    fam, theta = deform.LinearBlendSkinning(), np.array([0.3, 0.6, -0.7])
+    tr = Traverser(vox).set_pose(fam, theta)
+    o = np.array([[0.9026336669921875, 0.22655005753040314, -0.10207095742225647]])
+    d = np.array([[-0.8889949321746826, 0.40522071719169617, 0.2132701277732849]])
+    s = tr.traverse(o, d)
+    assert s.status[0] == 0 and s.n_queries[0] <= 3
+    assert s.count[0] >= 4

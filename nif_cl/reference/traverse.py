@@ -549,8 +549,8 @@ def _pick(gid, dt, g, want, prefer=None):
 
 def _query(o, d, eps_c, c, tmax, pr, pv, C8, hits):
     """The first event after cursor ``c`` for rays whose candidate pairs are ``(pr, pv)``
-    (local ray index, voxel): for each pair, the voxel's first inside interval ending at
-    ``te >= c + e``; it starts at ``ts <= c - e`` → *inside* (key ``c``), else *entered*
+    (local ray index, voxel): for each pair, the voxel's first closed inside interval ending
+    at ``te >= c + e`` (never-closed intervals are not events); it starts at ``ts <= c - e`` → *inside* (key ``c``), else *entered*
     (key ``ts``, or ``c`` when ``ts < c + e``: contiguous with the cursor), if the key is
     ``<= tmax``.  Smallest ``(key, voxel)`` wins.  Returns per ray ``found, voxel, kind
     (1 entered / 2 inside), tri, key, uvw, det``."""
@@ -568,7 +568,10 @@ def _query(o, d, eps_c, c, tmax, pr, pv, C8, hits):
     e = eps_c[pr]
     cc = c[pr]
     n_int, ts, te, gs, ge, gid = voxel_intervals(o[pr], d[pr], t, dt, e, C8)
-    okint = te >= (cc + e)[:, None]
+    # only intervals that close (ge >= 0): one that never closes has no exit (rounding of
+    # a ray nearly in a face's plane), so the exit rule would take it for a touch and the
+    # query would find it again at the same cursor, until the step guard
+    okint = (te >= (cc + e)[:, None]) & (ge >= 0)
     has = okint.any(axis=1)
     k = np.argmax(okint, axis=1)
     rows = np.arange(pr.size)
