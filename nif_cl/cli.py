@@ -41,7 +41,7 @@ CLI_DEFORMATIONS = ("twist", "bend", "taper", "stretch", "wave", "skinning")
 #: ``render``: most pixels of one image (4096 x 4096).  A render holds every pixel's rays,
 #: query results, reference, error maps and previews in memory at once, a few hundred
 #: bytes a pixel (about 8 GiB at this bound).
-MAX_RENDER_PIXELS = 4096 * 4096
+from .camera import MAX_RENDER_PIXELS  # noqa: E402  (one bound for Camera and the CLI)
 
 
 class UserError(ValueError):

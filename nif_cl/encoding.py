@@ -82,12 +82,19 @@ __all__ = [
     "write_flags_host",
     "PRIMES",
     "PRIVATE_SCRATCH_LIMIT",
+    "MAX_BAND_FREQUENCY",
 ]
 
 PRIMES = (1, 2654435761, 805459861)
 GRAD_MODES = ("auto", "atomic", "private")
 #: "auto" picks "private" only while (copies-1)·n_params·4 bytes stays below this.
 PRIVATE_SCRATCH_LIMIT = 256 * 2**20
+#: Largest top-band frequency ``freq_scale · 2^(n_frequencies-1)`` (``freq_scale`` itself
+#: when ``n_frequencies = 0``): 2^24.  The kernel computes it and the argument in float32 and
+#: rounds ``argument · 2/π`` to an int for its quadrant, which stays exact far below 2^31;
+#: beyond about 2^15 the float32 argument is already coarser than the period (the bands are
+#: noise), so this bound only refuses configurations that cannot work.
+MAX_BAND_FREQUENCY = float(2**24)
 
 
 def _is_int(v) -> bool:
@@ -115,6 +122,8 @@ class EncodingConfig:
     Fields (defaults):
         n_frequencies (3): ``F`` (0…12), sinusoid bands of γ; 0 = grid-only (baseline).
         freq_scale (π): ``c`` in ``sin(c·2^k·x)``; 1.0 = the paper's literal formula.
+            Finite, at least the smallest normal float32, and ``c·2^(F-1) <= 2^24``
+            (:data:`MAX_BAND_FREQUENCY`).
         n_levels (2): ``L``.
         base_resolution (64): ``N0``.
         per_level_scale (2.0): ``b`` (≥ 1).
@@ -149,6 +158,19 @@ class EncodingConfig:
         need_int("log2_hashmap_size", 1, 30)
         if not _is_real(self.freq_scale) or not math.isfinite(self.freq_scale) or self.freq_scale <= 0:
             raise ValueError(f"EncodingConfig.freq_scale must be a finite number > 0, got {self.freq_scale!r}")
+        # the kernel gets c as a float32 define and its top band's frequency c·2^(F-1) in
+        # float32: both must be finite (1e300 became "inff" and failed the build) and the
+        # quadrant index round(c·2^(F-1)·x·2/π) must fit an int (MAX_BAND_FREQUENCY)
+        top_band = float(self.freq_scale) * 2.0 ** max(int(self.n_frequencies) - 1, 0)
+        if top_band > MAX_BAND_FREQUENCY:
+            raise ValueError(f"EncodingConfig.freq_scale {self.freq_scale!r} is too large: "
+                             f"freq_scale·2^(n_frequencies-1) = {top_band:.6g} exceeds "
+                             f"{MAX_BAND_FREQUENCY:.0f} = 2^24 (MAX_BAND_FREQUENCY; "
+                             f"n_frequencies = {self.n_frequencies})")
+        if not np.float32(self.freq_scale) >= np.finfo(np.float32).tiny:
+            raise ValueError(f"EncodingConfig.freq_scale {self.freq_scale!r} is below the "
+                             f"smallest normal float32 ({np.finfo(np.float32).tiny:.8g}): the "
+                             "kernel would see 0 or a subnormal")
         if (not _is_real(self.per_level_scale) or not math.isfinite(self.per_level_scale)
                 or self.per_level_scale < 1.0):
             raise ValueError(f"EncodingConfig.per_level_scale must be a finite number >= 1, "

@@ -1041,6 +1041,9 @@ def load_mesh(source, *, weld: bool = True, on_missing: str = "raise",
         f = np.asarray(source[1])
         if f.size and f.dtype.kind not in "iu":
             raise MeshError(f"{label}: faces must be integer indices, got dtype {f.dtype}")
+        if f.ndim == 0:     # a scalar (np.array(0), a plain int) has no len()
+            raise MeshError(f"{label}: faces must be an (F, 3) array of triangles, got a "
+                            f"scalar (shape {f.shape})")
         parts = [_Part(vertices=v, faces=f.astype(np.int64).reshape(-1, 3) if f.size == 0
                        else f.astype(np.int64), material="default")]
     else:

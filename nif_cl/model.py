@@ -740,7 +740,23 @@ class Model:
     def from_bytes(cls, data: bytes, queue=None, name="model") -> "Model":
         """The model in ``data`` (the bytes of a model file).  Every malformed part -- the
         framing, the checksum, a header field of the wrong type or value, configs that do
-        not rebuild the stored layout -- raises :class:`ModelFileError` naming it."""
+        not rebuild the stored layout -- raises :class:`ModelFileError` naming it.
+
+        Nothing the header declares is built before it is checked: the parameter layout
+        the configs imply is computed from the configs alone and must equal the stored
+        layout, which must describe exactly the stored floats; only then is the network
+        allocated.  Header values are range-checked too: ``voxels.resolution`` in
+        ``[1, 2048]`` and equal to the config's, ``voxels.eps`` finite, ``>= 0`` and below
+        half a voxel (as :func:`~nif_cl.voxelize.voxelize` requires),
+        ``voxels.n_triangles >= -1``, ``transform.resolution`` an integer equal to the voxel
+        resolution, ``transform.scale`` a number, ``seed >= 0``, ``n_materials >= 1``."""
+        from types import SimpleNamespace
+
+        from .encoding import Encoding
+        from .loss import Loss
+        from .network import Network
+        from .reference import mlp as ref_mlp
+
         hdr, params = _parse(data, name)
 
         kinds = {dict: "a JSON object", int: "an integer", str: "a string",
@@ -754,30 +770,59 @@ class Model:
                                      f"got {v!r:.80}")
             return v
 
+        def implied_layout(fc):
+            """The layout ``NeuralField(fc)`` builds (encoding, mlp, loss blocks, in that
+            order, with the components' own groups), from the configs alone: no buffer is
+            allocated and no kernel is built."""
+            net = fc.resolved_network()
+            enc = SimpleNamespace(n_params=fc.encoding.n_params,
+                                  param_group=Encoding.param_group)
+            enc.param_blocks = Encoding.param_blocks.fget(enc)
+            ml = ref_mlp.layout(net)
+            mlp = SimpleNamespace(n_params=ml.n_params, layout=ml, config=net)
+            mlp.param_blocks = Network.param_blocks.fget(mlp)
+            lay = ParameterLayout()
+            lay.add_component("encoding", enc)
+            lay.add_component("mlp", mlp)
+            lay.add_component("loss", Loss(fc.loss))
+            return lay
+
+        def invalid(exc):
+            what = f"missing field {exc}" if isinstance(exc, KeyError) else \
+                f"{type(exc).__name__}: {exc}"
+            return ModelFileError(f"{name}: the header does not describe a valid model "
+                                  f"({what})")
+
+        header_errors = (KeyError, TypeError, ValueError, AttributeError, IndexError,
+                         OverflowError)
         try:
             config = ModelConfig.from_dict(need(hdr["config"], dict, "config"))
             deformation = deformation_from_json(hdr["deformation"])
-            transform = NormalizeTransform.from_json(need(hdr["transform"], dict, "transform"))
+            trh = need(hdr["transform"], dict, "transform")
+            need(trh["scale"], (int, float), "transform.scale")
+            tres = need(trh["resolution"], int, "transform.resolution")
+            transform = NormalizeTransform.from_json(trh)
             vxh = need(hdr["voxels"], dict, "voxels")
             R = need(vxh["resolution"], int, "voxels.resolution")
             if not 1 <= R <= 2048:
                 raise ModelFileError(f"{name}: the header's voxel resolution {R} is outside "
                                      "[1, 2048]")
-            bits = np.frombuffer(base64.b64decode(need(vxh["occupancy_bits"], str,
-                                                       "voxels.occupancy_bits"),
-                                                  validate=True), dtype=np.uint8)
-            if bits.size != (R ** 3 + 7) // 8:
-                raise ModelFileError(f"{name}: the occupancy has {bits.size} bytes, resolution "
-                                     f"{R} needs {(R ** 3 + 7) // 8}")
-            occ = np.unpackbits(bits, count=R ** 3).astype(bool).reshape(R, R, R)
+            if R != config.resolution:
+                raise ModelFileError(f"{name}: the header's voxel resolution {R} differs from "
+                                     f"the config's resolution {config.resolution}")
+            if tres != R:
+                raise ModelFileError(f"{name}: the header's transform.resolution {tres} "
+                                     f"differs from the voxel resolution {R}")
+            eps = float(need(vxh["eps"], (int, float), "voxels.eps"))
+            if not (math.isfinite(eps) and eps >= 0 and eps * R < 0.5):
+                raise ModelFileError(f"{name}: the header's voxels.eps {eps!r} must be finite, "
+                                     f">= 0 and below half a voxel (1/(2R) = {0.5 / R:.6g})")
             nt = need(vxh.get("n_triangles", -1), int, "voxels.n_triangles")
-            eps = need(vxh["eps"], (int, float), "voxels.eps")
-            voxels = VoxelGrid(R, occ, eps=float(eps), solid=need(vxh["solid"], bool,
-                                                                 "voxels.solid"),
-                               n_triangles=None if nt < 0 else nt)
-            if voxels.n_occupied != need(vxh["n_occupied"], int, "voxels.n_occupied"):
-                raise ModelFileError(f"{name}: the occupancy has {voxels.n_occupied} voxels, the "
-                                     f"header says {vxh['n_occupied']}")
+            if nt < -1:
+                raise ModelFileError(f"{name}: the header's voxels.n_triangles must be >= 0 "
+                                     f"(or -1: unknown), got {nt}")
+            solid = need(vxh["solid"], bool, "voxels.solid")
+            n_occ = need(vxh["n_occupied"], int, "voxels.n_occupied")
             n_mat = need(hdr["n_materials"], int, "n_materials")
             if n_mat < 1:
                 raise ModelFileError(f"{name}: the header's n_materials must be >= 1, got "
@@ -788,6 +833,8 @@ class Model:
                 raise ModelFileError(f"{name}: the header's material_names must be a list of "
                                      f"{n_mat} strings, got {names!r:.80}")
             seed = need(hdr.get("seed", 0), int, "seed")
+            if seed < 0:
+                raise ModelFileError(f"{name}: the header's seed must be >= 0, got {seed}")
             training = hdr.get("training")
             if training is not None:
                 need(training, dict, "training")
@@ -795,25 +842,47 @@ class Model:
                                                       "field_config"))
             stored_layout = ParameterLayout.from_dict(need(hdr["params"]["layout"], dict,
                                                            "params.layout"))
+            field_config = config.resolved_field(n_mat)
+            layout = implied_layout(field_config)
+        except ModelFileError:
+            raise
+        except header_errors as exc:
+            raise invalid(exc) from None
+        # check the declared network against the stored floats BEFORE building it
+        if field_config != stored_field:
+            raise ModelFileError(f"{name}: the stored field config does not match the one this "
+                                 "nif_cl builds from the model config")
+        if stored_layout.n_params != params.size:
+            raise ModelFileError(f"{name}: the stored parameter layout describes "
+                                 f"{stored_layout.n_params} floats, the file holds {params.size}")
+        if layout != stored_layout:
+            raise ModelFileError(f"{name}: the parameters ({params.size} floats) do not match "
+                                 f"the network this config builds ({layout.n_params})")
+        if not np.isfinite(params).all():
+            raise ModelFileError(f"{name}: the parameters hold non-finite values")
+        try:
+            bits = np.frombuffer(base64.b64decode(need(vxh["occupancy_bits"], str,
+                                                       "voxels.occupancy_bits"),
+                                                  validate=True), dtype=np.uint8)
+            if bits.size != (R ** 3 + 7) // 8:
+                raise ModelFileError(f"{name}: the occupancy has {bits.size} bytes, resolution "
+                                     f"{R} needs {(R ** 3 + 7) // 8}")
+            occ = np.unpackbits(bits, count=R ** 3).astype(bool).reshape(R, R, R)
+            voxels = VoxelGrid(R, occ, eps=eps, solid=solid,
+                               n_triangles=None if nt < 0 else nt)
+            if voxels.n_occupied != n_occ:
+                raise ModelFileError(f"{name}: the occupancy has {voxels.n_occupied} voxels, the "
+                                     f"header says {n_occ}")
             model = cls(None, deformation, config, queue, seed=seed,
                         _voxels=voxels, _transform=transform, _n_materials=n_mat,
                         _material_names=names)
         except ModelFileError:
             raise
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError,
-                OverflowError) as exc:
-            what = f"missing field {exc}" if isinstance(exc, KeyError) else \
-                f"{type(exc).__name__}: {exc}"
-            raise ModelFileError(f"{name}: the header does not describe a valid model "
-                                 f"({what})") from None
-        if model.field_config != stored_field:
-            raise ModelFileError(f"{name}: the stored field config does not match the one this "
-                                 "nif_cl builds from the model config")
+        except header_errors as exc:
+            raise invalid(exc) from None
         if model.field.layout != stored_layout or model.field.buffer_size != params.size:
             raise ModelFileError(f"{name}: the parameters ({params.size} floats) do not match "
                                  f"the network this config builds ({model.field.buffer_size})")
-        if not np.isfinite(params).all():
-            raise ModelFileError(f"{name}: the parameters hold non-finite values")
         model.field.set_params(params)
         model.training = dict(training or {})
         return model

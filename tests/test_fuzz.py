@@ -26,12 +26,13 @@ built once per process (``functools.cache``).  Every call runs under an address-
 (:func:`address_space_guard`, 3 GiB above the current size), so a runaway allocation fails
 the property instead of OOM-killing the machine.
 
-Defects found (each an ``xfail(strict=True)`` test at the bottom): ``Model.from_bytes``
-allocates the network a header declares before checking it; ``freq_scale`` beyond float32
-makes ``from_bytes`` raise ``KernelBuildError``; ``from_bytes`` does not check the values of
-``voxels.eps`` / ``transform.resolution``; ``Camera`` bounds neither the image size nor the
-type of ``width`` / ``height`` and accepts a non-finite ``up``; ``load_mesh((v, f))`` with
-0-d faces raises ``TypeError``.
+Defects found and fixed (each a regression test ``test_defect_*`` at the bottom, the
+properties asserting the same): ``Model.from_bytes`` allocated the network a header declares
+before checking it; ``freq_scale`` beyond float32 made ``from_bytes`` raise
+``KernelBuildError``; ``from_bytes`` did not check the values of ``voxels.eps`` /
+``transform.resolution``; ``Camera`` bounded neither the image size nor the type of
+``width`` / ``height`` and accepted a non-finite ``up``; ``load_mesh((v, f))`` with 0-d faces
+raised ``TypeError``.  None is pinned as a known defect now.
 """
 from __future__ import annotations
 
@@ -58,12 +59,11 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from nif_cl import data, deform
-from nif_cl.camera import Camera
+from nif_cl.camera import MAX_RENDER_PIXELS, Camera
 from nif_cl.deform import DeformationInverseError  # noqa: F401  (a documented ValueError)
 from nif_cl.grid import DeformedGrid, InvertedVoxelsError  # noqa: F401
 from nif_cl.mesh import Mesh, MeshError, SUPPORTED_FORMATS, load_mesh
 from nif_cl.model import Model, ModelConfig, ModelFileError, preset
-from nif_cl.runtime import KernelBuildError
 from nif_cl.trace import BvhStackOverflowError, TriangleTracer, trace_reference
 from nif_cl.train import MAX_SIZES, TrainConfig
 from nif_cl.voxelize import voxelize
@@ -564,14 +564,6 @@ def _rows(x):
         return 0
 
 
-def _ndim(x):
-    """``ndim`` of ``x`` as an array, or None when numpy cannot read it (ragged, odd)."""
-    try:
-        return np.asarray(x).ndim
-    except (TypeError, ValueError):
-        return None
-
-
 def _mesh_kwargs(v, f):
     """Material fields that fit ``(v, f)`` where they can (the fuzz is on v and f)."""
     return dict(material_ids=np.zeros(_rows(f), np.int32), material_names=["m"],
@@ -610,8 +602,7 @@ def prop_mesh_arrays(arrays, resolution, entry):
     if entry == "Mesh":
         out = attempt(Mesh, v, f, **_mesh_kwargs(v, f), errors=DOCUMENTED + types_ok)
     else:
-        if not types_ok and _ndim(f) == 0:
-            return known_defect("load_mesh((vertices, scalar faces)) raises TypeError")
+        # (scalar faces used to raise TypeError here: now MeshError, a documented ValueError)
         out = attempt(load_mesh, (v, f), errors=DOCUMENTED + types_ok)
     if not out.ok:
         return
@@ -907,9 +898,9 @@ def prop_model_header(where, op, value):
     stored = len(params) // 4
     big = _network_floats(cfg.get("field")) if isinstance(cfg, dict) else None
     if big is not None and big > 4 * stored + (1 << 20):
-        return known_defect("from_bytes builds the declared network before checking it")
+        note("declared network larger than the stored floats")   # refused before building
     if _freq_scale(cfg) > F32_MAX:
-        return known_defect("freq_scale beyond float32 fails the kernel build")
+        note("freq_scale beyond float32")                         # refused: ModelFileError
     try:
         blob = join_model(magic, version, hdr, params)
     except (TypeError, ValueError):     # a value json cannot write (e.g. a dict key)
@@ -919,8 +910,11 @@ def prop_model_header(where, op, value):
         assert str(out.error).startswith("h.nif: "), str(out.error)
         return
     m = out.result
-    if not (np.isfinite(m.voxels.eps) and m.voxels.eps >= 0) or m.transform.resolution < 1:
-        return known_defect("from_bytes accepts unchecked header values")
+    assert np.isfinite(m.voxels.eps) and m.voxels.eps >= 0, m.voxels.eps
+    assert m.transform.resolution == m.voxels.resolution, m.transform.resolution
+    assert not (big is not None and big > 4 * stored + (1 << 20)), \
+        "a header declaring a larger network than the stored floats loaded"
+    assert _freq_scale(cfg) <= F32_MAX, "a freq_scale beyond float32 loaded"
     o, d = reference_rays()
     q = attempt(m.trace, o[:8], d[:8], m.deformation.default_theta())
     if q.ok:
@@ -1022,25 +1016,21 @@ def prop_camera(width, height, eye, up, fov, render):
     huge image is refused with a clear error, not a MemoryError."""
     from nif_cl.render import render as render_image
 
-    out = attempt(Camera, eye=eye, up=up, fov_deg=fov, width=width, height=height,
-                  errors=(ValueError, TypeError))
+    out = attempt(Camera, eye=eye, up=up, fov_deg=fov, width=width, height=height)
     if not out.ok:
         return
     cam = out.result
-    if not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool)
-               for x in (width, height)):
-        return known_defect("Camera accepts non-integer width / height")
-    if width * height > 4096 * 4096:    # nif-cl render's bound (cli.MAX_RENDER_PIXELS)
-        # never called: between this bound and ~1e12 pixels rays() really allocates
-        return known_defect("Camera / render do not bound the image size")
+    assert all(isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+               for x in (width, height)), f"Camera accepted width={width!r} height={height!r}"
+    assert width * height <= MAX_RENDER_PIXELS, f"Camera accepted {width}x{height} pixels"
+    assert cam.width == width and cam.height == height and type(cam.width) is int
     if width * height > 4096:           # allowed, but its rays take memory in proportion
         return note("large camera not traced")
     rays = attempt(cam.rays)
     if not rays.ok:
         return
     o, d = rays.result
-    if not (np.isfinite(o).all() and np.isfinite(d).all()):
-        return known_defect("Camera accepts non-finite eye / up / fov")
+    assert np.isfinite(o).all() and np.isfinite(d).all(), "a camera gave non-finite rays"
     assert o.shape == d.shape == (width * height, 3)
     assert np.all(np.abs(np.linalg.norm(d, axis=1) - 1) < 1e-9)
     if render and width * height <= 64:
@@ -1114,48 +1104,41 @@ def test_stack_overflow_is_not_silent():
         tr.occluded(o, d)
 
 
-# --------------------------------------------------------------------------- known defects
-# Each is excluded from the properties above (known_defect) and pinned here: when one is
-# fixed, its strict xfail fails -- then drop the xfail and the exclusion.
+# --------------------------------------------------------------------------- fixed defects
+# Each was found by the properties above, pinned as an xfail(strict=True) test and then
+# fixed; the tests stay as regression tests (the properties now assert the same contract).
+# A new defect: pin it here with xfail(strict=True) and exclude it from its property with
+# known_defect until it is fixed.
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "Model.from_bytes builds the NeuralField of the header's config before comparing it "
-    "with the stored parameter layout, so an 85 KB file with a valid checksum that declares "
-    "a 2^22-entry, 4-feature hash grid allocates ~0.9 GB (2^24 entries: 3.6 GB, 9.5 s) "
-    "before raising ModelFileError"))
 def test_defect_from_bytes_allocates_declared_network():
+    """An 85 KB file (valid checksum) declaring a 2^22-entry, 4-feature hash grid used to
+    allocate ~0.9 GB (2^24 entries: 3.6 GB, 9.5 s) before raising: now the implied layout
+    is compared with the stored one before anything is built."""
     magic, version, hdr, params = split_model(fuzz_model_bytes())
     for enc in (hdr["config"]["field"]["encoding"], hdr["field_config"]["encoding"]):
         enc.update(log2_hashmap_size=22, n_features_per_level=4, base_resolution=1024)
     blob = join_model(magic, version, hdr, params)
-    attempt(Model.from_bytes, blob, errors=(ModelFileError,), seconds=30.0)
+    out = attempt(Model.from_bytes, blob, errors=(ModelFileError,), nbytes=50 << 20)
+    assert not out.ok and "do not match the network" in str(out.error), out.error
 
 
-@pytest.mark.xfail(strict=True, raises=MemoryError, reason=(
-    "Camera (and so render / render_reference) accepts any width x height: "
-    "Camera(width=10**7, height=10**7).rays() raises numpy's MemoryError (728 TiB), and "
-    "a 20000 x 20000 camera would really allocate tens of GB; only the CLI checks "
-    "MAX_RENDER_PIXELS"))
 def test_defect_camera_size_unbounded():
-    with pytest.raises(ValueError):
+    """Camera(width=10**7, height=10**7).rays() used to raise numpy's MemoryError (728 TiB);
+    the size is now bounded at construction (MAX_RENDER_PIXELS)."""
+    with pytest.raises(ValueError, match="too large"):
         Camera(width=10 ** 7, height=10 ** 7).rays()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Camera accepts a non-integer width or height (2.5, True): rays() of width 2.5 returns "
-    "3 columns per row, which is not width * height, and render() then fails inside "
-    "Image.from_query with 'TypeError: an integer is required' (height=True)"))
 def test_defect_camera_non_integer_size():
+    """width 2.5 used to give 3 columns a row, height True a TypeError in render."""
     for kw in (dict(width=2.5, height=2), dict(width=1, height=True)):
-        with pytest.raises((ValueError, TypeError)):
+        with pytest.raises(ValueError, match="must be an integer"):
             Camera(**kw)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Camera accepts a non-finite up vector (or an eye so far that |target - eye| "
-    "overflows): Camera(up=(nan, 0, 1)).rays() returns NaN directions without an error "
-    "(the parallel-up check compares a NaN norm, which is never < the bound)"))
 def test_defect_camera_non_finite_up():
+    """A NaN / inf up (or an eye so far that |target - eye| overflows) used to give NaN
+    directions silently: now refused, or finite unit directions."""
     for kw in (dict(up=(math.nan, 0.0, 1.0)), dict(up=(math.inf, 0.0, 0.0)),
                dict(eye=(1e300, -1e300, 0.0))):
         try:
@@ -1166,40 +1149,32 @@ def test_defect_camera_non_finite_up():
         assert np.isfinite(d).all(), kw
 
 
-@pytest.mark.xfail(strict=True, raises=KernelBuildError, reason=(
-    "EncodingConfig accepts any finite freq_scale > 0, but the kernel gets it as a float32 "
-    "define: freq_scale = 1e300 becomes -DFREQ_SCALE=inff and the build fails, so "
-    "Model.from_bytes of such a header (valid checksum) raises KernelBuildError, a "
-    "RuntimeError, not ModelFileError (and Model(...) with that config raises it too)"))
 def test_defect_freq_scale_beyond_float32():
+    """freq_scale = 1e300 used to reach the kernel build as -DFREQ_SCALE=inff
+    (KernelBuildError, a RuntimeError): EncodingConfig now refuses it."""
     magic, version, hdr, params = split_model(fuzz_model_bytes())
     for enc in (hdr["config"]["field"]["encoding"], hdr["field_config"]["encoding"]):
         enc["freq_scale"] = 1e300
-    with pytest.raises(ModelFileError):
+    with pytest.raises(ModelFileError, match="freq_scale"):
         Model.from_bytes(join_model(magic, version, hdr, params))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "Model.from_bytes checks the types but not the values of voxels.eps (NaN, inf, -1 "
-    "load, though voxelize refuses such an eps) and transform.resolution (-1, 0 and "
-    "1e300 load: NormalizeTransform takes int() of anything); the model carries them "
-    "and writes them back"))
 def test_defect_header_values_unchecked():
+    """voxels.eps NaN / inf / -1 and transform.resolution -1 / 0 / 1e300 used to load."""
     magic, version, hdr0, params = split_model(fuzz_model_bytes())
     for (a, b), value in ((("voxels", "eps"), math.nan), (("voxels", "eps"), -1.0),
                           (("voxels", "eps"), math.inf), (("transform", "resolution"), -1),
+                          (("transform", "resolution"), 0),
                           (("transform", "resolution"), 1e300)):
         hdr = json.loads(json.dumps(hdr0))
         hdr[a][b] = value
-        with pytest.raises(ModelFileError):
+        with pytest.raises(ModelFileError, match=f"{a}.{b}"):
             Model.from_bytes(join_model(magic, version, hdr, params))
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError, reason=(
-    "load_mesh((vertices, faces)) with a 0-d faces array (or a Python int) raises "
-    "'TypeError: len() of unsized object' from its 'no faces' check instead of MeshError "
-    "(a 1-D or (F, 2) faces array gets the MeshError 'faces must be an (F, 3) array')"))
 def test_defect_load_mesh_scalar_faces():
+    """load_mesh((v, f)) with 0-d faces used to raise 'TypeError: len() of unsized object'."""
     v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    with pytest.raises(MeshError):
-        load_mesh((v, np.array(0)))
+    for f in (np.array(0), 0, np.int64(2)):
+        with pytest.raises(MeshError, match="faces must be an"):
+            load_mesh((v, f))

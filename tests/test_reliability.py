@@ -312,6 +312,22 @@ MALFORMED = {
     "count negative": (_set(["params", "count"], -4), "params count"),
     "count string": (_set(["params", "count"], "many"), "params count"),
     "header a list": (lambda h: [h], "JSON object"),
+    # values (not only types) are checked: each of these used to load
+    "eps NaN": (_set(["voxels", "eps"], float("nan")), "voxels.eps"),
+    "eps half a voxel": (_set(["voxels", "eps"], 1 / 16), "voxels.eps"),
+    "n_triangles below -1": (_set(["voxels", "n_triangles"], -5), "voxels.n_triangles"),
+    "seed negative": (_set(["seed"], -1), "seed"),
+    "transform resolution float": (_set(["transform", "resolution"], 8.0),
+                                   "transform.resolution"),
+    "transform resolution other": (_set(["transform", "resolution"], 16),
+                                   "transform.resolution"),
+    "transform scale string": (_set(["transform", "scale"], "2"), "transform.scale"),
+    "voxel resolution not the config's": (_set(["voxels", "resolution"], 4),
+                                          "config's resolution"),
+    "freq_scale beyond float32": (lambda h: _set(["field_config", "encoding", "freq_scale"],
+                                                 1e300)(_set(["config", "field", "encoding",
+                                                              "freq_scale"], 1e300)(h)),
+                                  "freq_scale"),
 }
 
 
@@ -334,6 +350,52 @@ def test_info_on_malformed_header_prints_one_line(model_bytes, tmp_path, capsys)
         rc, so, err = _cli(["info", str(p)], capsys)
         line = _one_line_error(rc, err)
         assert str(p) in line, (name, line)
+
+
+def test_from_bytes_checks_the_declared_network_before_building_it(model_bytes,
+                                                                   monkeypatch):
+    """A header declaring a larger network than the stored floats (valid checksum) is
+    refused from the configs alone: the NeuralField is never constructed (it used to be,
+    allocating what the header declared: ~1-3.6 GB from an 85 KB file)."""
+    import nif_cl.field
+    from nif_cl.model import Model, ModelFileError
+
+    def grow(h):
+        for enc in (h["config"]["field"]["encoding"], h["field_config"]["encoding"]):
+            enc.update(log2_hashmap_size=24, n_features_per_level=4, base_resolution=1024)
+        return h
+
+    built = []
+    real = nif_cl.field.NeuralField.__init__
+
+    def spy(self, *a, **kw):
+        built.append(1)
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(nif_cl.field.NeuralField, "__init__", spy)
+    t0 = time.perf_counter()
+    with pytest.raises(ModelFileError, match=r"m\.nif: the parameters \(\d+ floats\) do not "
+                                             r"match the network this config builds"):
+        Model.from_bytes(_rewrite_header(model_bytes, grow), name="m.nif")
+    assert built == [] and time.perf_counter() - t0 < 2.0
+    Model.from_bytes(model_bytes)                      # the unedited file still builds
+    assert built == [1]
+
+
+def test_from_bytes_stored_layout_must_describe_the_stored_floats(model_bytes):
+    """16 extra floats (count raised to match, checksum valid): the stored layout no longer
+    describes the stored floats -> ModelFileError before anything is built."""
+    from nif_cl.model import Model, ModelFileError
+
+    magic, version, hlen = struct.unpack_from("<8sIQ", model_bytes, 0)
+    hdr = json.loads(model_bytes[20:20 + hlen])
+    hdr["params"]["count"] += 16
+    h = json.dumps(hdr).encode()
+    body = struct.pack("<8sIQ", magic, version, len(h)) + h + model_bytes[20 + hlen:-32] + \
+        bytes(64)
+    with pytest.raises(ModelFileError, match=r"the stored parameter layout describes \d+ "
+                                             r"floats, the file holds \d+"):
+        Model.from_bytes(body + hashlib.sha256(body).digest())
 
 
 def test_load_is_bounded(tmp_path, model_bytes):
@@ -364,6 +426,64 @@ def test_load_is_bounded(tmp_path, model_bytes):
     ok = tmp_path / "ok.nif"
     ok.write_bytes(model_bytes)
     Model.load(ok)
+
+
+# --------------------------------------------------------------------------- encoding, camera
+
+def test_freq_scale_bounded_by_float32_kernel():
+    """freq_scale·2^(F-1) above 2^24 (MAX_BAND_FREQUENCY) is refused by EncodingConfig with
+    a ValueError that states the limit (1e300 used to reach the kernel as FREQ_SCALE=inff
+    and fail the build with KernelBuildError); the bound itself is allowed."""
+    from nif_cl.encoding import MAX_BAND_FREQUENCY, EncodingConfig
+
+    assert MAX_BAND_FREQUENCY == 2.0 ** 24
+    for kw in (dict(freq_scale=1e300), dict(freq_scale=3.5e38), dict(freq_scale=1e30),
+               dict(n_frequencies=12, freq_scale=2.0 ** 13 * 1.001),
+               dict(n_frequencies=0, freq_scale=2.0 ** 25)):
+        with pytest.raises(ValueError, match=r"freq_scale .* too large: .* exceeds "
+                                             r"16777216 = 2\^24"):
+            EncodingConfig(**kw)
+    with pytest.raises(ValueError, match="smallest normal float32"):
+        EncodingConfig(freq_scale=1e-300)            # float32 0: the bands would be constant
+    EncodingConfig(n_frequencies=12, freq_scale=2.0 ** 13)
+    EncodingConfig(n_frequencies=0, freq_scale=2.0 ** 24)
+    EncodingConfig(freq_scale=np.float32(1.0))
+
+
+def test_camera_checks_sizes_and_vectors():
+    from nif_cl import camera
+    from nif_cl.camera import MAX_RENDER_PIXELS, Camera
+
+    assert cli.MAX_RENDER_PIXELS is camera.MAX_RENDER_PIXELS == 4096 * 4096   # one bound
+    t0 = time.perf_counter()
+    Camera(width=4096, height=4096)                  # the bound itself (no rays made)
+    for w, h in ((4097, 4096), (1, MAX_RENDER_PIXELS + 1), (10 ** 12, 10 ** 12)):
+        with pytest.raises(ValueError, match=f"{w}x{h} = {w * h} pixels is too large"):
+            Camera(width=w, height=h)
+    assert time.perf_counter() - t0 < 1.0            # refused before allocating rays
+    for bad in (2.5, 8.0, True, np.bool_(True), "8", None, np.float64(4)):
+        with pytest.raises(ValueError, match="must be an integer number of pixels"):
+            Camera(width=bad)
+    with pytest.raises(ValueError, match="must be an integer"):
+        Camera.orbit((0, 0, 0), (1, 1, 1), width=2.5)
+    cam = Camera(width=np.int64(3), height=np.uint8(2), eye=np.array([0.5, -2.0, 0.5]))
+    assert type(cam.width) is int and cam.width == 3 and cam.height == 2
+    assert cam.eye == (0.5, -2.0, 0.5) and Camera.from_json(cam.to_json()) == cam
+    json.dumps(cam.to_json())
+    for kw, needle in ((dict(up=(np.nan, 0, 1)), "up must be finite"),
+                       (dict(eye=(0, np.inf, 0)), "eye must be finite"),
+                       (dict(target=(0, 0)), "target must be 3 finite numbers"),
+                       (dict(up=(0, 0, 0)), "up vector must be nonzero"),
+                       (dict(eye=(1e308, 0, 0), target=(-1e308, 0, 0)), "too far apart"),
+                       (dict(fov_deg=np.nan), "fov_deg"), (dict(fov_deg="40"), "fov_deg")):
+        with pytest.raises(ValueError, match=needle):
+            Camera(**kw)
+    # huge but finite vectors: normalised without overflow -> finite unit directions
+    for kw in (dict(eye=(1e300, -1e300, 0.0)), dict(up=(0.0, 1e300, 1e300)),
+               dict(up=(0.0, 0.0, 5e-324))):
+        o, d = Camera(width=3, height=2, **kw).rays()
+        assert np.isfinite(o).all() and np.isfinite(d).all(), kw
+        assert np.all(np.abs(np.linalg.norm(d, axis=1) - 1) < 1e-12), kw
 
 
 # --------------------------------------------------------------------------- mesh files
