@@ -130,13 +130,19 @@ class Camera:
         # width / height go through unconverted: Camera checks them (int(2.5) would hide one)
         return cls(tuple(c + dist * direction), tuple(c), tuple(up), fov_deg, width, height)
 
-    def rays(self):
-        """``(origins, directions)``, each ``(height·width, 3)`` float64, directions unit."""
+    def rays(self, rows=None):
+        """``(origins, directions)``, each ``(height·width, 3)`` float64, directions unit,
+        row-major from the top row; ``rows=(r0, r1)``: only image rows ``r0 <= y < r1``
+        (``(r1-r0)·width`` rays, bit for bit those rows of the whole image's rays)."""
         r, u, f = self.basis()
         th = np.tan(np.radians(self.fov_deg) / 2)
         aspect = self.width / self.height
         xs = ((np.arange(self.width) + 0.5) / self.width * 2 - 1) * th * aspect
-        ys = (1 - (np.arange(self.height) + 0.5) / self.height * 2) * th
+        r0, r1 = (0, self.height) if rows is None else (int(rows[0]), int(rows[1]))
+        if not 0 <= r0 <= r1 <= self.height:
+            raise ValueError(f"rows must satisfy 0 <= r0 <= r1 <= height = {self.height}, got "
+                             f"{rows!r}")
+        ys = (1 - (np.arange(r0, r1) + 0.5) / self.height * 2) * th
         X, Y = np.meshgrid(xs, ys)
         d = f[None, None] + X[..., None] * r + Y[..., None] * u
         d /= np.linalg.norm(d, axis=-1, keepdims=True)

@@ -75,10 +75,37 @@ class Image:
         }
 
 
-def render(model, camera: Camera, theta, **kw) -> Image:
-    """Render the neural model at pose ``theta`` (one pose; no retraining)."""
-    o, d = camera.rays()
-    return Image.from_query(model.trace(o, d, theta, **kw), camera)
+#: pixels per tile of :func:`render` (its rays and query results exist one tile at a time)
+RENDER_TILE_PIXELS = 1 << 18
+
+
+def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS, **kw) -> Image:
+    """Render the neural model at pose ``theta`` (one pose; no retraining).
+
+    Streamed in tiles of whole rows, about ``tile_pixels`` pixels each: only the image
+    (61 bytes a pixel) and one tile's rays and query results are held at a time.  The
+    result does not depend on the tiling (per-ray queries)."""
+    if isinstance(tile_pixels, bool) or not isinstance(tile_pixels, (int, np.integer)) or \
+            tile_pixels < 1:
+        raise ValueError(f"tile_pixels must be a positive integer, got {tile_pixels!r}")
+    h, w = camera.height, camera.width
+    img = Image(hit=np.zeros((h, w), bool), t=np.full((h, w), np.inf),
+                normal=np.zeros((h, w, 3)), albedo=np.zeros((h, w, 3)),
+                material=np.full((h, w), -1, np.int32))
+    rows = max(1, int(tile_pixels) // w)
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        o, d = camera.rays(rows=(r0, r1))
+        q = model.trace(o, d, theta, **kw)
+        hit = np.asarray(q["hit"], bool).reshape(r1 - r0, w)
+        img.hit[r0:r1] = hit
+        img.t[r0:r1] = np.where(hit, np.asarray(q["t"], np.float64).reshape(r1 - r0, w), np.inf)
+        img.normal[r0:r1] = np.where(hit[..., None], np.asarray(q["normal"], np.float64)
+                                     .reshape(r1 - r0, w, 3), 0.0)
+        img.albedo[r0:r1] = np.where(hit[..., None], np.asarray(q["albedo"], np.float64)
+                                     .reshape(r1 - r0, w, 3), 0.0)
+        img.material[r0:r1] = np.where(hit, np.asarray(q["material"]).reshape(r1 - r0, w), -1)
+    return img
 
 
 def render_reference(mesh, deformation, theta, camera: Camera, queue=None) -> Image:

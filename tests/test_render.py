@@ -64,3 +64,34 @@ def test_animation_writes_frames_and_gif(tmp_path):
     assert (tmp_path / "frame.gif").exists()
     with pytest.raises(ValueError, match="frames"):
         render.render_animation(SphereModel(), cam, [[1.0]], 0, tmp_path)
+
+
+def test_render_streams_in_tiles_with_the_same_image():
+    """render() traces whole-row tiles of about tile_pixels pixels: every tiling (one row,
+    a few rows, a partial last tile, the whole image) gives exactly the untiled image, and
+    no single query sees more rays than a tile; camera.rays(rows=...) are exactly those rows
+    of the whole image's rays."""
+    cam = Camera(eye=(0.5, -1.5, 0.5), target=(0.5, 0.5, 0.5), fov_deg=40, width=37, height=29)
+    o, d = cam.rays()
+    o2, d2 = cam.rays(rows=(5, 11))
+    assert np.array_equal(o2, o[5 * 37:11 * 37]) and np.array_equal(d2, d[5 * 37:11 * 37])
+
+    class Counting(SphereModel):
+        def __init__(self):
+            self.sizes = []
+
+        def trace(self, o, d, theta):
+            self.sizes.append(o.shape[0])
+            return super().trace(o, d, theta)
+
+    whole = render.render(SphereModel(), cam, np.array([1.0]), tile_pixels=10 ** 6)
+    for tp in (1, 37, 100, 37 * 29 - 1):
+        m = Counting()
+        img = render.render(m, cam, np.array([1.0]), tile_pixels=tp)
+        assert max(m.sizes) <= max(37, tp) and sum(m.sizes) == 37 * 29
+        for k in ("hit", "t", "normal", "albedo", "material"):
+            assert np.array_equal(getattr(img, k), getattr(whole, k)), (tp, k)
+    with pytest.raises(ValueError, match="rows"):
+        cam.rays(rows=(3, 40))
+    with pytest.raises(ValueError, match="tile_pixels"):
+        render.render(SphereModel(), cam, np.array([1.0]), tile_pixels=0)
