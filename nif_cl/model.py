@@ -395,10 +395,10 @@ class Model:
             tr = self.traverser()
             if self._pose is None or not np.array_equal(self._pose, th):
                 self._pose = None
-                self._check_box(th)
+                in_box = self._check_box(th)
                 tr.set_pose(self.deformation, th)   # raises InvertedVoxelsError
                 vc = tr.voxel_corners.get().reshape(tr.n_occupied, 8, 3).astype(np.float64)
-                self._check_representable(th, vc)
+                self._check_representable(th, vc, every_voxel=not in_box)
                 self._vc = vc
                 self._pose = th.copy()
         return tr
@@ -410,18 +410,31 @@ class Model:
                              f"{mode!r}")
         out = [(p.name, float(v), p.low, p.high) for p, v in zip(self.deformation.parameters, th)
                if not p.low <= v <= p.high]
-        if not out or mode == "ignore":
-            return
+        if not out:
+            return True
+        if mode == "ignore":
+            return False
         msg = (f"pose outside the {self.deformation.name!r} family's parameter box (the poses "
                "it is trained on): " + ", ".join(f"{n} = {v:.6g} not in [{lo:.6g}, {hi:.6g}]"
                                                  for n, v, lo, hi in out))
         if mode == "raise":
             raise PoseOutsideBoxError(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=4)
+        return False
 
-    def _check_representable(self, th, vc):
+    #: occupied voxels the representability check samples for a pose inside the family's
+    #: box (every voxel for a pose outside it): the box is where the families are designed
+    #: to be representable, so the sample only has to catch a grid too coarse for the whole
+    #: box (aliasing shows in every voxel); it keeps set_pose cheap (skinning at R = 32:
+    #: 8.4 ms for all 3038 voxels)
+    REPRESENTABLE_SAMPLE = 256
+
+    def _check_representable(self, th, vc, every_voxel=True):
         R = self.resolution
         occ = np.asarray(self.voxels.occupied, dtype=np.float64)
+        if not every_voxel and occ.shape[0] > self.REPRESENTABLE_SAMPLE:
+            pick = np.linspace(0, occ.shape[0] - 1, self.REPRESENTABLE_SAMPLE).astype(np.int64)
+            occ, vc = occ[pick], vc[pick]
         c = (occ + 0.5) / R
         local = np.array([[k & 1, (k >> 1) & 1, (k >> 2) & 1] for k in range(8)], np.float64)
         dx = (local - 0.5) / R                                   # (8, 3) corner - centre
