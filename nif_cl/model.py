@@ -10,8 +10,9 @@ until its occlusion probability exceeds 0.5 or the ray's segments run out.  A hi
 from the predicted distance (``Windows.reconstruct``, ``distance_space``), its normal from the
 predicted one (``deformed_normals``, ``normal_space``: rest normals go through ``J^{-T}`` of
 the voxel in the pose), albedo and material come from their heads.  Rays are processed in
-chunks (``chunk``, default 65536 rays), so a 4K image (8.3 M rays) never holds more than one
-chunk's state.  Rays may start inside the grid (secondary and shadow rays).  Hits count in
+chunks (``chunk``, default: what fits the query engine's 256 MiB pool, at most 262 144 rays:
+``QueryEngine.default_chunk``), so a 4K image (8.3 M rays) never holds more than one chunk's
+state.  Rays may start inside the grid (secondary and shadow rays).  Hits count in
 the open interval ``tmin < t < tmax``: a reconstructed ``t`` at or past ``tmax`` is a miss.
 Directions are normalized; a zero or non-finite direction or origin raises ``ValueError``;
 a pose with inverted voxels raises :class:`~nif_cl.grid.InvertedVoxelsError`.
@@ -489,7 +490,7 @@ class Model:
             raise ValueError("tmax must not be NaN nor below tmin")
         return o, d / ln[:, None], t0, t1
 
-    def trace(self, origins, directions, theta, tmin=0.0, tmax=np.inf, chunk=65536) -> dict:
+    def trace(self, origins, directions, theta, tmin=0.0, tmax=np.inf, chunk=None) -> dict:
         """Closest hits of deformed-space rays at pose ``theta`` (module docstring).
 
         Returns ``hit (n,) bool``, ``t (n,)`` (inf on a miss), ``normal (n,3)`` deformed unit
@@ -497,14 +498,14 @@ class Model:
         return self._query(origins, directions, theta, tmin, tmax, chunk, shade=True)
 
     def occluded(self, origins, directions, theta, tmin=0.0, tmax=np.inf,
-                 chunk=65536) -> np.ndarray:
+                 chunk=None) -> np.ndarray:
         """``(n,) bool``: whether each ray hits anything in ``(tmin, tmax)`` (the same
         windows and decisions as :meth:`trace`, without shading)."""
         return self._query(origins, directions, theta, tmin, tmax, chunk, shade=False)["hit"]
 
     def _query(self, origins, directions, theta, tmin, tmax, chunk, shade):
-        if not _is_int(chunk) or chunk < 1:
-            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        if chunk is not None and (not _is_int(chunk) or chunk < 1):
+            raise ValueError(f"chunk must be a positive integer or None, got {chunk!r}")
         o, d, t0, t1 = self._rays(origins, directions, tmin, tmax)
         with self._lock:
             self.set_pose(theta)
@@ -513,7 +514,7 @@ class Model:
             if back is not None:
                 shift = back if shift is None else shift + back
             eng = self.query_engine()
-            eng.chunk = int(chunk)
+            eng.chunk = eng.default_chunk() if chunk is None else int(chunk)
             out = eng.run(o, d, t0, t1, shade=shade)
             self.last_query_stats = dict(eng.last_stats)
         if shift is not None:

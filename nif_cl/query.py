@@ -59,17 +59,26 @@ class QueryEngine:
     """Device-resident queries of one traverser (voxels + pose) and one field.
 
     ``QueryEngine(traverser, field, K, distance_space="rest", normal_space="rest",
-    chunk=65536, local_size=64, force_float=False)``: ``traverser`` a
+    chunk=None, local_size=64, force_float=False)``: ``traverser`` a
     :class:`~nif_cl.traverse.Traverser` with ONE pose set (its corners, BVH and topology are
     read at each :meth:`run`, so a new pose needs nothing here); ``field`` a
     :class:`~nif_cl.field.NeuralField` on the traverser's queue (or any object with
     ``infer(points, point_valid, flags)``: then each iteration's inputs go to the host and its
     outputs come back, for test oracles); ``K`` segments per window; ``chunk`` rays per
-    wavefront (the pool's size); ``force_float`` builds the float path on an fp64 device.
+    wavefront (the pool's size; default :meth:`default_chunk`: as many as fit
+    ``POOL_BYTES``, at most ``MAX_CHUNK``); ``force_float`` builds the float path on an fp64
+    device.
     """
 
+    #: default pool budget (bytes) and the largest default chunk: each iteration has a
+    #: fixed cost (launches, two reads), so fewer, larger wavefronts are faster -- measured
+    #: on 262 144 bench rays (AMD EPYC, AVX2): 278 / 328 / 344 k rays/s with chunks of
+    #: 65 536 / 131 072 / 262 144 rays (72 / 36 / 18 iterations)
+    POOL_BYTES = 256 << 20
+    MAX_CHUNK = 1 << 18
+
     def __init__(self, traverser, field, K, distance_space="rest", normal_space="rest", *,
-                 chunk=65536, local_size=64, force_float=False):
+                 chunk=None, local_size=64, force_float=False):
         if distance_space not in DISTANCE_SPACES:
             raise ValueError(f"distance_space must be one of {DISTANCE_SPACES}, got "
                              f"{distance_space!r}")
@@ -78,15 +87,15 @@ class QueryEngine:
                              f"{normal_space!r}")
         if isinstance(K, bool) or not isinstance(K, (int, np.integer)) or not 1 <= K <= 64:
             raise ValueError(f"K must be an integer in [1, 64], got {K!r}")
-        if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
-            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        if chunk is not None and (isinstance(chunk, bool) or
+                                  not isinstance(chunk, (int, np.integer)) or chunk < 1):
+            raise ValueError(f"chunk must be a positive integer or None, got {chunk!r}")
         self.traverser = traverser
         self.field = field
         self.queue = q = traverser.queue
         self.K = int(K)
         self.distance_space = distance_space
         self.normal_space = normal_space
-        self.chunk = int(chunk)
         info = runtime.device_info(q)
         self.double = bool(info.has_fp64 and not force_float)
         self.real = np.float64 if self.double else np.float32
@@ -104,12 +113,27 @@ class QueryEngine:
         self.local_size = int(max(1, min(int(local_size), kmax, info.max_work_group_size)))
         self._device_net = (getattr(field, "queue", None) is q
                             and hasattr(field, "enqueue_infer_into"))
+        self.chunk = self.default_chunk() if chunk is None else int(chunk)
         self._cap = 0
         self._b = {}
         self._counters_host = np.zeros(4, np.int32)
         self.last_stats = {}
 
     # ------------------------------------------------------------------ pool
+    def row_bytes(self) -> int:
+        """Pooled bytes per ray (the buffers of :meth:`_pool`)."""
+        K, rb = self.K, np.dtype(self.real).itemsize
+        n_in = int(self.field.n_in) if self._device_net else 1
+        n_out = int(self.field.network_config.n_out) if self._device_net else 8
+        net_real = 0 if self._device_net else 4 * rb
+        return (24 + 8 + 2 * rb + 8 + 40 + 4 + K * 36 + 4 + K * 24 + K * 3
+                + 4 * n_in + 4 * n_out + 4 + net_real + 1 + rb + 3 * rb + 12 + 4)
+
+    def default_chunk(self) -> int:
+        """Rays per wavefront by default: ``POOL_BYTES // row_bytes()`` (at least 4096), at
+        most ``MAX_CHUNK``."""
+        return int(max(4096, min(self.MAX_CHUNK, self.POOL_BYTES // self.row_bytes())))
+
     def _pool(self, n):
         """Buffers for ``n`` rays (grown to the next power of two, at most ``chunk``)."""
         if n <= self._cap:
