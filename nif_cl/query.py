@@ -116,6 +116,7 @@ class QueryEngine:
         self.chunk = self.default_chunk() if chunk is None else int(chunk)
         self._cap = 0
         self._b = {}
+        self.n_allocations = 0   # times the pool was (re)allocated
         self._counters_host = np.zeros(4, np.int32)
         self.last_stats = {}
 
@@ -165,7 +166,7 @@ class QueryEngine:
             "albedo": mk(3 * cap, np.float32), "material": mk(cap, np.int32),
         }
         self._cap = cap
-        self.n_allocations = getattr(self, "n_allocations", 0) + 1
+        self.n_allocations += 1
         return self._b
 
     @property
