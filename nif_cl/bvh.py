@@ -127,6 +127,41 @@ def prepare_rays(origins, directions, tmin=0.0, tmax=np.inf):
     return o32, d32, tmin32, smin, tmax32, smax
 
 
+def check_interval(tmin, tmax, n):
+    """The ray-interval rule of every query (``Model.trace``/``occluded``,
+    ``TriangleTracer``; CONVENTIONS): ``tmin`` finite, ``tmax`` not NaN nor below ``tmin``
+    (``tmin == tmax``: an empty interval, a miss), each a scalar or one value per ray of
+    ``n``.  Returns float64 scalars or ``(n,)`` arrays; a violation raises ``ValueError``
+    naming how many rays and the first index."""
+    t0 = np.asarray(tmin, dtype=np.float64)
+    t1 = np.asarray(tmax, dtype=np.float64)
+    for name, a in (("tmin", t0), ("tmax", t1)):
+        if a.ndim != 0 and a.shape != (n,):
+            raise ValueError(f"{name} must be a scalar or have shape ({n},) (one per ray), "
+                             f"got shape {a.shape}")
+    if t0.ndim == 0 and not np.isfinite(t0):
+        raise ValueError(f"tmin is {'NaN' if np.isnan(t0) else 'infinite'} ({float(t0)}): "
+                         "tmin must be finite")
+    if t1.ndim == 0 and np.isnan(t1):
+        raise ValueError("tmax is NaN")
+    if t0.ndim == 0 and t1.ndim == 0:
+        if t1 < t0:
+            raise ValueError(f"tmax {float(t1)} is below tmin {float(t0)} (for all {n} rays)")
+        return t0, t1
+    bad = ~np.isfinite(t0) if t0.ndim else np.zeros(n, bool)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(f"{idx.size} ray(s) have a tmin that is NaN or infinite (tmin must "
+                         f"be finite); first at index {int(idx[0])}")
+    with np.errstate(invalid="ignore"):
+        bad = np.broadcast_to(np.isnan(t1) | (t1 < t0), (n,))
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(f"{idx.size} ray(s) have a tmax that is NaN or below tmin; first at "
+                         f"index {int(idx[0])}")
+    return t0, t1
+
+
 def _interval_arg(v, n, name):
     a = np.asarray(v, dtype=np.float64)
     if a.ndim == 0:

@@ -82,6 +82,7 @@ from .encoding import EncodingConfig
 from .field import FieldConfig, NeuralField
 from .images import atomic_path
 from .loss import LossConfig
+from .bvh import check_interval
 from .mesh import Mesh, NormalizeTransform
 from .network import NetworkConfig
 from .params import ParameterLayout
@@ -476,19 +477,8 @@ class Model:
         if bad.any():
             raise ValueError(f"{int(bad.sum())} rays have a zero or non-finite direction "
                              f"(first index {int(np.flatnonzero(bad)[0])})")
-        t0 = np.asarray(tmin, dtype=np.float64)
-        t1 = np.asarray(tmax, dtype=np.float64)
-        for name, a in (("tmin", t0), ("tmax", t1)):
-            if a.ndim != 0 and a.shape != (n,):
-                raise ValueError(f"{name} must be a scalar or have shape ({n},) (one per ray), "
-                                 f"got shape {a.shape}")
-        t0 = np.broadcast_to(t0, (n,))
-        t1 = np.broadcast_to(t1, (n,))
-        if np.isnan(t0).any() or np.isinf(t0).any():
-            raise ValueError("tmin must be finite")
-        if np.isnan(t1).any() or (t1 < t0).any():
-            raise ValueError("tmax must not be NaN nor below tmin")
-        return o, d / ln[:, None], t0, t1
+        t0, t1 = check_interval(tmin, tmax, n)
+        return o, d / ln[:, None], np.broadcast_to(t0, (n,)), np.broadcast_to(t1, (n,))
 
     def trace(self, origins, directions, theta, tmin=0.0, tmax=np.inf, chunk=None) -> dict:
         """Closest hits of deformed-space rays at pose ``theta`` (module docstring).

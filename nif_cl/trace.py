@@ -69,7 +69,7 @@ import numpy as np
 import pyopencl.array as cla
 
 from . import runtime
-from .bvh import Bvh, BvhStackOverflowError, prepare_rays, _Launcher
+from .bvh import Bvh, BvhStackOverflowError, check_interval, prepare_rays, _Launcher
 
 __all__ = ["TriangleTracer", "TraceResult", "trace_reference", "clear_tracer_cache",
            "BvhStackOverflowError"]
@@ -126,38 +126,6 @@ def _to_frame32(v64, frame):
     if s == 1.0 and not off.any():
         return np.ascontiguousarray(v64, dtype=np.float32)
     return np.ascontiguousarray((v64 - off) * s, dtype=np.float32)
-
-
-def _check_interval(tmin, tmax, n):
-    """Model.trace's rule for ``tmin < t < tmax`` (module docstring); float64 arrays or
-    scalars back."""
-    t0 = np.asarray(tmin, dtype=np.float64)
-    t1 = np.asarray(tmax, dtype=np.float64)
-    for name, a in (("tmin", t0), ("tmax", t1)):
-        if a.ndim != 0 and a.shape != (n,):
-            raise ValueError(f"{name} must be a scalar or have shape ({n},) (one per ray), "
-                             f"got shape {a.shape}")
-    if t0.ndim == 0 and not np.isfinite(t0):
-        raise ValueError(f"tmin is {'NaN' if np.isnan(t0) else 'infinite'} ({float(t0)}): "
-                         "tmin must be finite")
-    if t1.ndim == 0 and np.isnan(t1):
-        raise ValueError("tmax is NaN")
-    if t0.ndim == 0 and t1.ndim == 0:
-        if t1 < t0:
-            raise ValueError(f"tmax {float(t1)} is below tmin {float(t0)} (for all {n} rays)")
-        return t0, t1
-    bad = ~np.isfinite(t0) if t0.ndim else np.zeros(n, bool)
-    if bad.any():
-        idx = np.flatnonzero(bad)
-        raise ValueError(f"{idx.size} ray(s) have a tmin that is NaN or infinite (tmin must "
-                         f"be finite); first at index {int(idx[0])}")
-    with np.errstate(invalid="ignore"):
-        bad = np.broadcast_to(np.isnan(t1) | (t1 < t0), (n,))
-    if bad.any():
-        idx = np.flatnonzero(bad)
-        raise ValueError(f"{idx.size} ray(s) have a tmax that is NaN or below tmin; first at "
-                         f"index {int(idx[0])}")
-    return t0, t1
 
 
 def _check_faces(faces, nv):
@@ -270,7 +238,7 @@ class TriangleTracer:
         o64 = np.asarray(origins, dtype=np.float64)
         if o64.ndim != 2 or o64.shape[1] != 3:
             prepare_rays(origins, directions, tmin, tmax)   # raises the shape error
-        tmin, tmax = _check_interval(tmin, tmax, o64.shape[0])
+        tmin, tmax = check_interval(tmin, tmax, o64.shape[0])
         off, s = self.frame
         if s != 1.0 or off.any():
             if o64.ndim == 2 and o64.shape[1] == 3:
