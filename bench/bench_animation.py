@@ -8,10 +8,10 @@ camera rays and the same shadow rays, frame after frame.
   the bunny's, only finer) while four times the count still fits the target, then the
   largest triangles split at their centroid (1 → 3, flat, no T-junctions: still watertight)
   to land on the target; per-face materials, face/vertex colours, UVs and vertex normals
-  are carried along.  Nothing is downloaded.  Built as a :class:`nif_cl.mesh.Mesh`;
+  are carried along.  Nothing is downloaded.  Built as a :class:`nif_cl.geometry.mesh.Mesh`;
   :class:`nif_cl.model.Model` normalizes it into the rest cube and ``model.mesh`` (that rest
   mesh) is the geometry of every path.
-* **Deformation and poses.**  :class:`nif_cl.deform.LinearBlendSkinning` with its defaults
+* **Deformation and poses.**  :class:`nif_cl.geometry.deform.LinearBlendSkinning` with its defaults
   (3 bones along z, joints about x, box +-60 deg).  ``--keyframes`` (4) poses drawn
   uniformly in the box with ``--seed``, ``--frames`` (24) poses along them
   (``interpolate``, piecewise linear, uniform times); none is a training pose specially.
@@ -30,7 +30,7 @@ camera rays and the same shadow rays, frame after frame.
   200 k-triangle mesh, 1500 steps).
 * **Exact paths** (the same frames, rays and light), each doing all of its own per-frame
   work:  ``tracer``: ``lbs.forward(model.mesh.vertices, theta)``,
-  :class:`nif_cl.trace.TriangleTracer` built once before the loop and ``refit`` per frame,
+  :class:`nif_cl.rt.trace.TriangleTracer` built once before the loop and ``refit`` per frame,
   ``intersect`` the primary rays, geometric normals of the hit triangles, shadow rays
   offset ``--shadow-offset-exact`` voxels along them, ``occluded``;  ``embreex`` (Embree 4
   through embreex, when importable): the same deformation, a new ``EmbreeScene`` +
@@ -90,13 +90,15 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 from common import tile_rows  # noqa: E402
-from nif_cl import data, deform, images, runtime  # noqa: E402
-from nif_cl.camera import Camera  # noqa: E402
-from nif_cl.dataset import DatasetConfig  # noqa: E402
-from nif_cl.images import atomic_path  # noqa: E402
-from nif_cl.model import Model, preset  # noqa: E402
-from nif_cl.trace import TriangleTracer  # noqa: E402
-from nif_cl.train import TrainConfig, train  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl.evaluation import images  # noqa: E402
+from nif_cl.evaluation.camera import Camera  # noqa: E402
+from nif_cl.training.dataset import DatasetConfig  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
+from nif_cl.model.model import Model, preset  # noqa: E402
+from nif_cl.rt.trace import TriangleTracer  # noqa: E402
+from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 AMBIENT = 0.15
 BACKGROUND = (1.0, 1.0, 1.0)

@@ -49,8 +49,8 @@ def _median(xs):
 
 
 def build_field(queue):
-    from nif_cl.encoding import EncodingConfig
-    from nif_cl.field import FieldConfig, NeuralField
+    from nif_cl.nn.encoding import EncodingConfig
+    from nif_cl.nn.field import FieldConfig, NeuralField
 
     cfg = FieldConfig(encoding=EncodingConfig(n_frequencies=3, n_levels=2, base_resolution=64,
                                               per_level_scale=2.0, n_features_per_level=3,
@@ -119,8 +119,8 @@ def main(argv=None) -> int:
     batch = args.batch
 
     from nif_cl import runtime
-    from nif_cl.images import atomic_path
-    from nif_cl.loss import Loss
+    from nif_cl.evaluation.images import atomic_path
+    from nif_cl.nn.loss import Loss
 
     queue = runtime.default_queue()
     dev = runtime.device_name(queue)

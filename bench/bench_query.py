@@ -1,5 +1,5 @@
 """Full-query speed of :meth:`nif_cl.model.Model.trace` / :meth:`~nif_cl.model.Model.occluded`
-(the device-resident query engine, :mod:`nif_cl.query`) against the exact tracer of the
+(the device-resident query engine, :mod:`nif_cl.model.query`) against the exact tracer of the
 deforming mesh, per pose, on the bundled Stanford bunny under a twist.
 
 For each resolution (``--resolutions``, default 32 and 16; preset ``"proposed"``, K = 1) the
@@ -50,14 +50,15 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from nif_cl import data, deform, runtime  # noqa: E402
-from nif_cl.dataset import DatasetConfig  # noqa: E402
-from nif_cl.grid import DeformedGrid  # noqa: E402
-from nif_cl.images import atomic_path  # noqa: E402
-from nif_cl.model import Model, preset  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl.training.dataset import DatasetConfig  # noqa: E402
+from nif_cl.geometry.grid import DeformedGrid  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
+from nif_cl.model.model import Model, preset  # noqa: E402
 from nif_cl.reference.query import query_windows  # noqa: E402
-from nif_cl.trace import TriangleTracer  # noqa: E402
-from nif_cl.train import TrainConfig, train  # noqa: E402
+from nif_cl.rt.trace import TriangleTracer  # noqa: E402
+from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 POSES = (np.array([2.0]), np.array([1.9]))   # twist angles (rad across the cube)
 

@@ -1,4 +1,4 @@
-"""Benchmark of the exact reference tracer (nif_cl.trace.TriangleTracer) and the LBVH.
+"""Benchmark of the exact reference tracer (nif_cl.rt.trace.TriangleTracer) and the LBVH.
 
 Prints the device, then on a ~80-100 k triangle mesh (the bundled bunny when nif_cl.data
 ships one, else an 81 920-triangle icosphere) with 1 M random rays (origins on a sphere of
@@ -34,10 +34,10 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from nif_cl.images import atomic_path  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
 from nif_cl import runtime  # noqa: E402
-from nif_cl.bvh import Bvh  # noqa: E402
-from nif_cl.trace import TriangleTracer  # noqa: E402
+from nif_cl.rt.bvh import Bvh  # noqa: E402
+from nif_cl.rt.trace import TriangleTracer  # noqa: E402
 
 
 def load_mesh(which="auto"):
@@ -154,7 +154,7 @@ def bench_bvh_refit(q, repeat, sizes=(5000, 30000)):
 def bench_sort(q, repeat, sizes=(5000, 30000, 65536, 100000)):
     import pyopencl.array as cla
 
-    from nif_cl.bvh import _radix_sorter
+    from nif_cl.rt.bvh import _radix_sorter
 
     rng = np.random.default_rng(6)
     srt = _radix_sorter(q.context)

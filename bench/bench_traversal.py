@@ -1,5 +1,5 @@
-"""Benchmark of the deformed-voxel traversal (nif_cl.traverse) and the linearized ground
-truth (nif_cl.ground_truth) on the bundled Stanford bunny, twist pose.
+"""Benchmark of the deformed-voxel traversal (nif_cl.rt.traverse) and the linearized ground
+truth (nif_cl.rt.ground_truth) on the bundled Stanford bunny, twist pose.
 
 Prints the device, then:
 
@@ -65,15 +65,16 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from nif_cl import data, deform, runtime  # noqa: E402
-from nif_cl.bvh import Bvh  # noqa: E402
-from nif_cl.grid import DeformedGrid  # noqa: E402
-from nif_cl.ground_truth import GroundTruth  # noqa: E402
-from nif_cl.images import atomic_path  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl.rt.bvh import Bvh  # noqa: E402
+from nif_cl.geometry.grid import DeformedGrid  # noqa: E402
+from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
 from nif_cl.reference import traverse as rt  # noqa: E402
-from nif_cl.trace import TriangleTracer  # noqa: E402
-from nif_cl.traverse import Traverser  # noqa: E402
-from nif_cl.voxelize import voxelize  # noqa: E402
+from nif_cl.rt.trace import TriangleTracer  # noqa: E402
+from nif_cl.rt.traverse import Traverser  # noqa: E402
+from nif_cl.geometry.voxelize import voxelize  # noqa: E402
 
 POSE_A = np.array([2.0])   # twist angle (rad across the cube)
 POSE_B = np.array([2.2])   # the "new pose" for refits

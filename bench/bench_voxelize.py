@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--resolutions", default="32,64,128")
     args = p.parse_args(argv)
-    from nif_cl.voxelize import voxelize
+    from nif_cl.geometry.voxelize import voxelize
 
     res = [int(r) for r in args.resolutions.split(",")]
     cpu = cpu_model()
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
             if name == "sphere_101k" and R == 128:
                 headline = med
         info["meshes"].append(entry)
-    from nif_cl.images import atomic_path
+    from nif_cl.evaluation.images import atomic_path
 
     out = Path(args.out)
     with atomic_path(out) as tmp:          # a reader never sees a half-written file

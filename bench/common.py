@@ -12,7 +12,7 @@ Contents:
 * :func:`paper_config`: the paper's configuration of a preset (R = 32, L = 2, N0 = 64,
   Fdim = 3, F = 3 for ``proposed``; the baselines keep their grid-only encoding, F = 0).
 * :func:`train_preset`: build a :class:`nif_cl.model.Model` and train it with a
-  :class:`nif_cl.train.TrainConfig` from a few flags; returns the model, the report and a
+  :class:`nif_cl.training.trainer.TrainConfig` from a few flags; returns the model, the report and a
   JSON-able summary of the training (steps, batch, samples/s, recoveries, wall time).
 * :func:`model_cache_path`, :func:`load_or_train`: trained models cached under ``out/``
   (git-ignored) so a harness can reuse another's models; the cache key is every setting
@@ -36,9 +36,10 @@ ROOT = HERE.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from nif_cl import deform, runtime  # noqa: E402
-from nif_cl import evaluate as ev  # noqa: E402
-from nif_cl.dataset import DatasetConfig  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl import runtime  # noqa: E402
+from nif_cl.evaluation import evaluate as ev  # noqa: E402
+from nif_cl.training.dataset import DatasetConfig  # noqa: E402
 
 RESULTS = HERE / "results"
 MODEL_CACHE = ROOT / "out" / "bench_models"
@@ -71,7 +72,7 @@ def paper_config(preset_name: str, resolution: int = 32):
     features per level, F = 3 PE bands (``proposed``; the baselines are grid-only, F = 0).
     The library defaults already are these values; they are checked here so a change of a
     default cannot silently change the paper tables."""
-    from nif_cl.model import preset
+    from nif_cl.model.model import preset
 
     cfg = preset(preset_name, resolution=int(resolution))
     enc = cfg.field.encoding
@@ -93,9 +94,9 @@ def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8
     """Build and train one model; returns ``(model, report, summary)``.
 
     ``config`` (a ModelConfig) overrides :func:`paper_config`; ``train_kw`` go to
-    :class:`~nif_cl.train.TrainConfig` (e.g. ``max_recoveries``)."""
-    from nif_cl.model import Model
-    from nif_cl.train import TrainConfig, train
+    :class:`~nif_cl.training.trainer.TrainConfig` (e.g. ``max_recoveries``)."""
+    from nif_cl.model.model import Model
+    from nif_cl.training.trainer import TrainConfig, train
 
     cfg = config if config is not None else paper_config(preset_name, resolution)
     t0 = time.perf_counter()
@@ -139,7 +140,7 @@ def load_or_train(raw_mesh, scene, family_name, preset_name, *, queue=None, use_
     """A trained model from the cache (``out/bench_models``) when one with exactly these
     settings exists, else trained (:func:`train_preset`) and cached.  Returns ``(model,
     summary)``; ``summary["from_cache"]`` says which."""
-    from nif_cl.model import Model
+    from nif_cl.model.model import Model
 
     path = model_cache_path(scene, family_name, preset_name, **settings)
     if use_cache and path.is_file():
@@ -233,7 +234,7 @@ PANEL_CHANNELS = ("normal", "albedo", "depth", "material")
 
 def camera_for(voxels, family, thetas, size, azimuth=-60.0, elevation=20.0):
     """One orbit camera framing the deformed grid corners over all ``thetas``."""
-    from nif_cl.camera import Camera
+    from nif_cl.evaluation.camera import Camera
 
     lo, hi = None, None
     for th in np.atleast_2d(np.asarray(thetas, np.float64)):
@@ -245,7 +246,7 @@ def camera_for(voxels, family, thetas, size, azimuth=-60.0, elevation=20.0):
 
 
 def panels(img, depth_range=None):
-    """The preview tiles of a :class:`nif_cl.render.Image` in ``PANEL_CHANNELS`` order."""
+    """The preview tiles of a :class:`nif_cl.evaluation.render.Image` in ``PANEL_CHANNELS`` order."""
     p = img.previews(depth_range)
     return [p[c] for c in PANEL_CHANNELS]
 
@@ -259,7 +260,7 @@ def depth_range(img):
 def write_columns(path, columns, labels):
     """A PNG whose columns are images (each a list of ``PANEL_CHANNELS`` tiles) and whose
     rows are the channels."""
-    from nif_cl import images
+    from nif_cl.evaluation import images
 
     rows = [[col[i] for col in columns] for i in range(len(PANEL_CHANNELS))]
     im = tile_rows(rows, col_labels=labels, row_labels=list(PANEL_CHANNELS))
@@ -271,7 +272,7 @@ def write_columns(path, columns, labels):
 def save_figure(fig, path) -> Path:
     """``fig.savefig`` atomically (matplotlib Agg), then close the figure."""
     import matplotlib.pyplot as plt
-    from nif_cl.images import atomic_path
+    from nif_cl.evaluation.images import atomic_path
 
     p = Path(path)
     with atomic_path(p) as tmp:

@@ -12,13 +12,13 @@ the mesh grows from ~1 k to ~1 M triangles, beside the exact tracers.
   :meth:`Model.trace` on ``--rays`` rays of one pose (median of ``--repeat`` after a
   warm-up); the mean number of segments per ray (first traversal call) explains the
   trend.  Bytes: :attr:`Model.nbytes` with the fixed 2^16 table, and what the same network
-  would take with tables sized to the occupied voxels (:func:`nif_cl.autosize.config_nbytes`
+  would take with tables sized to the occupied voxels (:func:`nif_cl.training.autosize.config_nbytes`
   of the sized config; not trained).  The exact references' bytes and rays/s do not depend
   on R: one line each.
 * **Mesh sweep** (an icosphere, subdivisions 3 → 8: 1 280 → 1 310 720 triangles; ``--quick``:
   3 → 5): for each mesh a model at R=32 with the default network trained ``--mesh-steps``
   steps (the training data's generation time grows with triangles per voxel: reported),
-  its rays/s and bytes; :class:`~nif_cl.trace.TriangleTracer` (build ms, ``intersect``
+  its rays/s and bytes; :class:`~nif_cl.rt.trace.TriangleTracer` (build ms, ``intersect``
   rays/s, mesh + LBVH bytes) and embreex when importable (rays/s, resident-memory growth of
   the scene build) on the same rays of the same pose.  The neural query never touches the
   triangles, so its rays/s and bytes stay flat while the tracers' bytes grow linearly.
@@ -41,13 +41,14 @@ for p in (ROOT, ROOT / "bench"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
-from nif_cl.images import atomic_path  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
 from nif_cl import autosize as A  # noqa: E402
-from nif_cl import data, deform, runtime  # noqa: E402
-from nif_cl.evaluate import evaluate, sample_poses, sample_rays, write_json  # noqa: E402
-from nif_cl.mesh import load_mesh  # noqa: E402
-from nif_cl.model import Model  # noqa: E402
-from nif_cl.train import train  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl.evaluation.evaluate import evaluate, sample_poses, sample_rays, write_json  # noqa: E402
+from nif_cl.geometry.mesh import load_mesh  # noqa: E402
+from nif_cl.model.model import Model  # noqa: E402
+from nif_cl.training.trainer import train  # noqa: E402
 from pareto import bench_references, time_trace  # noqa: E402
 
 D = A.PAPER_DEFAULT
@@ -57,7 +58,7 @@ def one_model(mesh, deformation, R, steps, batch, n_rays, repeat, queue, theta=N
               eval_rays=1024):
     t0 = time.perf_counter()
     rest, tf = mesh.normalized(R)
-    from nif_cl.voxelize import voxelize
+    from nif_cl.geometry.voxelize import voxelize
 
     tv = time.perf_counter()
     vox = voxelize(rest, R)
@@ -217,7 +218,7 @@ def main(argv=None):
         row, model, rest, th, o, d = one_model(m, twist, 32, mesh_steps, a.batch, n_rays,
                                                a.repeat, queue, None)
         refs, _ = bench_references(rest, twist, th, o, d, a.repeat, queue)
-        from nif_cl.trace import TriangleTracer
+        from nif_cl.rt.trace import TriangleTracer
 
         V = np.asarray(twist.forward(rest.vertices, th), np.float64)
         tb = time.perf_counter()

@@ -30,7 +30,7 @@ for p in (ROOT, ROOT / "tests"):
 import test_fuzz as fz  # noqa: E402  (the properties live with the CI tests)
 
 from nif_cl import runtime  # noqa: E402
-from nif_cl.images import atomic_path  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
 
 
 def _failures(exc) -> list:

@@ -10,8 +10,8 @@ default of 600 steps because the paper default on the bunny at R=32 only starts 
 hits after ~300 steps of batch 4096 -- measured: held-out hit accuracy 0.53 (= all-miss) at
 step 200, 0.64 at 300, 0.87 at 400):
 every config is the ``proposed`` preset, trained with the same settings (``--steps`` of
-batch ``--batch``, :func:`nif_cl.autosize.default_train_config`, seed 0) on the pose
-distribution of ``--deformation``, and evaluated with :func:`nif_cl.evaluate.evaluate`
+batch ``--batch``, :func:`nif_cl.training.autosize.default_train_config`, seed 0) on the pose
+distribution of ``--deformation``, and evaluated with :func:`nif_cl.evaluation.evaluate.evaluate`
 against the **exact deformed mesh** on held-out poses (``--eval-poses`` × ``--eval-rays``).
 Distance errors are in voxels of R=32 of the mesh (``distance_voxels_ref``: each model's
 rest-cube error taken to mesh units, divided by one R=32 voxel), so models of different
@@ -24,7 +24,7 @@ timed calls after a warm-up call.  Bytes: :attr:`Model.nbytes` (float32 paramete
 occupancy bits).
 
 Exact references on the same charts, as zero-error points, on the same rays of the same
-pose (the default config's frame): :class:`nif_cl.trace.TriangleTracer` over the deformed
+pose (the default config's frame): :class:`nif_cl.rt.trace.TriangleTracer` over the deformed
 mesh (``intersect``; bytes: float32 vertices + int32 triangles + its LBVH), and embreex when
 importable (``EmbreeScene.run``, one call; bytes: the measured growth of the process's
 resident memory while the scene is built and committed, which holds Embree's copy of the
@@ -56,11 +56,12 @@ for p in (ROOT, ROOT / "bench" / "peers"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
-from nif_cl.images import atomic_path  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
 from nif_cl import autosize as A  # noqa: E402
-from nif_cl import data, deform, runtime  # noqa: E402
-from nif_cl.evaluate import evaluate, sample_rays, write_json  # noqa: E402
-from nif_cl.model import Model  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl.evaluation.evaluate import evaluate, sample_rays, write_json  # noqa: E402
+from nif_cl.model.model import Model  # noqa: E402
 
 D = A.PAPER_DEFAULT
 
@@ -144,7 +145,7 @@ def rss_bytes():
 
 
 def bench_references(rest, deformation, theta, o, d, repeat, queue):
-    from nif_cl.trace import TriangleTracer
+    from nif_cl.rt.trace import TriangleTracer
 
     V = np.asarray(deformation.forward(rest.vertices, theta), np.float64)
     F = np.asarray(rest.faces, np.int64)
@@ -355,7 +356,7 @@ def main(argv=None):
         cfg = A.knobs_to_config(k, vox)
         model = Model(rest, deformation, cfg, queue=queue, seed=0, normalize=False,
                       _voxels=vox, _transform=tf)
-        from nif_cl.train import train
+        from nif_cl.training.trainer import train
 
         rep = train(model, tcfg)
         ev = evaluate(model, poses=eval_poses, n_rays=eval_rays, seed=0, per_pose=False)

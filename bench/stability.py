@@ -10,7 +10,7 @@ Sections (``--sections``, default all, in this order; each writes its part of
   the cube; the box is ±360°), bend 0 → 180° (the whole box), skinning with every joint at
   the same angle 0 → 1.5 × the box limit (60° → 90°: past the box, where linear blend
   skinning starts to fold).  A pose whose deformed grid has inverted voxels cannot be
-  traversed (:class:`nif_cl.grid.InvertedVoxelsError`): it is recorded as ``inverted`` with
+  traversed (:class:`nif_cl.geometry.grid.InvertedVoxelsError`): it is recorded as ``inverted`` with
   the smallest corner determinant, not evaluated.  Metrics vs the exact deformed mesh and
   vs the linearized ground truth, and the linearization gap, per magnitude.
 * ``seeds``: ``--n-seeds`` (5) training seeds per preset on one case (``--seed-case``,
@@ -36,7 +36,7 @@ Sections (``--sections``, default all, in this order; each writes its part of
   (``--robust-steps``): learning rates 10, 1e3, 1e6; batches of 1, 8 and 64 samples;
   extreme pose boxes (twist ±720°, bend 0–360°, skinning ±90°).  Each run records whether
   it stayed finite, what the divergence guard did (its restores with their learning rates,
-  or the :class:`~nif_cl.train.TrainingDivergedError` it raised), the steps the device
+  or the :class:`~nif_cl.training.trainer.TrainingDivergedError` it raised), the steps the device
   guard skipped, the final loss, held-out hit accuracy/normal error, and for the extreme
   boxes the fraction of the box whose poses invert voxels (those are redrawn).  These runs
   are short: their held-out hit accuracy is printed beside that of a network that always
@@ -72,13 +72,15 @@ sys.path.insert(0, str(HERE))
 from common import (RESULTS, device_header, load_or_train, make_family,  # noqa: E402
                     markdown_table, pick, pyplot, save_figure, write_json)
 
-from nif_cl import data, deform, metrics, runtime  # noqa: E402
-from nif_cl import evaluate as ev  # noqa: E402
-from nif_cl.ground_truth import GroundTruth  # noqa: E402
-from nif_cl.mesh import load_mesh  # noqa: E402
-from nif_cl.model import PRESETS  # noqa: E402
-from nif_cl.traverse import Traverser, corner_dets  # noqa: E402
-from nif_cl.voxelize import voxelize, winding_number  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl.evaluation import metrics  # noqa: E402
+from nif_cl.evaluation import evaluate as ev  # noqa: E402
+from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
+from nif_cl.geometry.mesh import load_mesh  # noqa: E402
+from nif_cl.model.model import PRESETS  # noqa: E402
+from nif_cl.rt.traverse import Traverser, corner_dets  # noqa: E402
+from nif_cl.geometry.voxelize import voxelize, winding_number  # noqa: E402
 
 SECTIONS = ("magnitude", "seeds", "hard", "linearization", "robustness")
 EXTRA_SECTIONS = ("convergence",)   # run on demand (--sections convergence)
@@ -641,7 +643,7 @@ def all_miss_accuracy(model, poses, n_rays, seed, q):
 
 
 def section_robustness(cfg, q):
-    from nif_cl.train import TrainingDivergedError
+    from nif_cl.training.trainer import TrainingDivergedError
 
     bunny = data.load("bunny")
     R = int(cfg["robust_resolution"])

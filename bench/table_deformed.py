@@ -4,7 +4,7 @@ For each case ``family:scene`` (default ``twist:bunny,bend:dragon,skinning:teapo
 bundled real mesh, every family the issue names) the three presets are trained on the same
 pose distribution (the family's full parameter box; ``lsnif-static`` on its one rest pose,
 as in the paper) in the paper configuration (R = 32, L = 2, N0 = 64, Fdim = 3, F = 3 for
-``proposed``) and evaluated with :func:`nif_cl.evaluate.evaluate` on the SAME held-out
+``proposed``) and evaluated with :func:`nif_cl.evaluation.evaluate.evaluate` on the SAME held-out
 poses and rays (``--poses`` poses drawn from the evaluation seed stream, never trained on;
 ``--rays`` rays each), against the exact deformed mesh (``vs_exact``, the user's error) and
 the linearized ground truth (``vs_linearized``, the network's error); the linearization gap
@@ -47,9 +47,9 @@ from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_head
                     write_columns, write_json)
 
 from nif_cl import data, runtime  # noqa: E402
-from nif_cl import evaluate as ev  # noqa: E402
-from nif_cl.model import PRESETS  # noqa: E402
-from nif_cl.render import render, render_reference  # noqa: E402
+from nif_cl.evaluation import evaluate as ev  # noqa: E402
+from nif_cl.model.model import PRESETS  # noqa: E402
+from nif_cl.evaluation.render import render, render_reference  # noqa: E402
 
 FULL = dict(resolution=32, steps=1000, batch=8192, poses=6, rays=4096, size=160,
             cases="twist:bunny,bend:dragon,skinning:teapot")

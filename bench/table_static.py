@@ -1,6 +1,6 @@
 """The paper's Table 1 (§3.1): prediction error on a single static pose.
 
-Three presets (``nif_cl.model.PRESETS``) on each scene (default: the bundled bunny, the
+Three presets (``nif_cl.model.model.PRESETS``) on each scene (default: the bundled bunny, the
 textured dragon and the four-material teapot), paper configuration (R = 32, L = 2, N0 = 64,
 Fdim = 3, F = 3 for ``proposed``; F = 0 for the baselines):
 
@@ -10,7 +10,7 @@ Fdim = 3, F = 3 for ``proposed``; F = 0 for the baselines):
 
 all evaluated on the SAME rays at the static pose (the identity: "no deformation is
 applied"), ``--rays`` rays of the evaluation mix (80 % outside-in, 10 % from the surface,
-10 % from inside; :func:`nif_cl.evaluate.evaluate`).  Metrics (``nif_cl.metrics``): distance
+10 % from inside; :func:`nif_cl.evaluation.evaluate.evaluate`).  Metrics (``nif_cl.evaluation.metrics``): distance
 MAE in rest-cube units and voxels, normal error (degrees), hit accuracy, albedo L1, material
 accuracy, against the exact mesh (``vs_exact``; at the identity pose the linearized ground
 truth equals it up to float32, ``linearized_vs_exact`` is recorded).  Also a Figure-3-like
@@ -49,9 +49,9 @@ from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_head
                     write_columns, write_json)
 
 from nif_cl import data, runtime  # noqa: E402
-from nif_cl import evaluate as ev  # noqa: E402
-from nif_cl.model import PRESETS  # noqa: E402
-from nif_cl.render import render, render_reference  # noqa: E402
+from nif_cl.evaluation import evaluate as ev  # noqa: E402
+from nif_cl.model.model import PRESETS  # noqa: E402
+from nif_cl.evaluation.render import render, render_reference  # noqa: E402
 
 FULL = dict(resolution=32, steps=1000, batch=8192, rays=16384, size=160,
             scenes="bunny,dragon,teapot")

@@ -85,12 +85,13 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from nif_cl import data, deform, runtime  # noqa: E402
-from nif_cl.grid import DeformedGrid, InvertedVoxelsError  # noqa: E402
-from nif_cl.images import atomic_path  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.geometry import deform  # noqa: E402
+from nif_cl.geometry.grid import DeformedGrid, InvertedVoxelsError  # noqa: E402
+from nif_cl.evaluation.images import atomic_path  # noqa: E402
 from nif_cl.reference import traverse as rt  # noqa: E402
-from nif_cl.traverse import Traverser  # noqa: E402
-from nif_cl.voxelize import voxelize  # noqa: E402
+from nif_cl.rt.traverse import Traverser  # noqa: E402
+from nif_cl.geometry.voxelize import voxelize  # noqa: E402
 
 FEATURES = ("corner", "edge", "diagonal")
 ANGLES = ("steep", "grazing")

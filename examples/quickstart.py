@@ -54,7 +54,7 @@ QUICK = dict(resolution=16, steps=100, batch_size=4096, eval_poses=2, eval_rays=
 
 def overview(pred, ref, voxel_size):
     """Rows normal / albedo / depth / material; columns model / exact / error."""
-    from nif_cl import images, render
+    from nif_cl.evaluation import images, render
 
     e = render.error_maps(pred, ref)
     lo = np.min(ref.t[ref.hit]) if ref.hit.any() else 0.0
@@ -90,11 +90,12 @@ def main(argv=None) -> int:
         out_dir, png = out, out / "quickstart.png"
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    from nif_cl import data, evaluate as ev, images, render, runtime
-    from nif_cl.camera import Camera
+    from nif_cl import data, runtime
+    from nif_cl.evaluation import evaluate as ev, images, render
+    from nif_cl.evaluation.camera import Camera
     from nif_cl.cli import make_deformation, metrics_table
-    from nif_cl.model import Model, preset
-    from nif_cl.train import TrainConfig, train
+    from nif_cl.model.model import Model, preset
+    from nif_cl.training.trainer import TrainConfig, train
 
     t_all = time.perf_counter()
     q = runtime.default_queue()

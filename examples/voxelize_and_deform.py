@@ -25,7 +25,7 @@ def parse_args(argv=None):
     p.add_argument("--scene", default="default", help="bundled scene name or mesh path")
     p.add_argument("--resolution", type=int, default=32)
     p.add_argument("--deformation", default="twist",
-                   help="deformation family (nif_cl.deform.FAMILIES, default arguments)")
+                   help="deformation family (nif_cl.geometry.deform.FAMILIES, default arguments)")
     p.add_argument("--theta", default=None, help="pose, comma-separated")
     p.add_argument("--out", default="out/voxels.png")
     p.add_argument("--quick", action="store_true", help="resolution 12, small image")
@@ -74,9 +74,10 @@ def draw(rest, deformed, faces, out, title, dpi):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from nif_cl import data, deform
-    from nif_cl.grid import DeformedGrid
-    from nif_cl.voxelize import voxelize
+    from nif_cl import data
+    from nif_cl.geometry import deform
+    from nif_cl.geometry.grid import DeformedGrid
+    from nif_cl.geometry.voxelize import voxelize
 
     R = 12 if args.quick else args.resolution
     fam = deform.FAMILIES.get(args.deformation)

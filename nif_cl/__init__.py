@@ -1,8 +1,17 @@
 """nif_cl — a deformation-aware neural intersection function as an OpenCL compute library.
 
-Data flows one way: mesh → voxels → deformed grid → segments → samples → model → images.
-This module only re-exports the public API of the modules named after those concepts.
+Data flows one way, and the subpackages follow it:
+``geometry`` (mesh → voxels → deformed grid) → ``rt`` (segments, ground truth, exact tracer)
+→ ``nn`` (encoding, network, loss, optimizer, field) → ``model`` (the model, its file, the
+query engine) → ``training`` (samples, trainer, autosize) and ``evaluation`` (metrics,
+camera, render, images).  ``runtime`` owns the OpenCL context and the kernel cache,
+``reference`` the float64 NumPy twin of every kernel in ``cl/``, ``data`` the bundled scenes.
+
+This module only re-exports the public API.  The flat module paths of earlier versions
+(``nif_cl.mesh``, ``nif_cl.model``'s neighbours, …) still import, with a
+DeprecationWarning (:mod:`nif_cl._compat`).
 """
+from . import _compat
 from .runtime import (  # noqa: F401
     KernelBuildError,
     NoOpenCLPlatformError,
@@ -12,42 +21,70 @@ from .runtime import (  # noqa: F401
     get_queue,
     info,
 )
+from .geometry import (  # noqa: F401
+    Bend,
+    Compose,
+    Deformation,
+    DeformationInverseError,
+    DeformedGrid,
+    Identity,
+    InvertedVoxelsError,
+    LinearBlendSkinning,
+    Mesh,
+    NormalizeTransform,
+    Parameter,
+    SineWave,
+    Stretch,
+    Taper,
+    Twist,
+    VoxelGrid,
+    deform,
+    deformation_from_json,
+    load_mesh,
+)
+from .geometry.voxelize import voxelize  # noqa: F401  (the function; nif_cl._compat)
+from .rt import Bvh, TriangleTracer, trace_reference  # noqa: F401
+from .nn import (  # noqa: F401
+    Adam,
+    Encoding,
+    EncodingConfig,
+    FieldConfig,
+    Loss,
+    LossConfig,
+    Network,
+    NetworkConfig,
+    NeuralField,
+    OptimizerConfig,
+)
+from .model import (  # noqa: F401
+    PRESETS,
+    Model,
+    ModelConfig,
+    ModelFileError,
+    PoseOutsideBoxError,
+    QueryEngine,
+    UnrepresentablePoseError,
+    preset,
+)
+from .training import (  # noqa: F401
+    DatasetConfig,
+    SampleGenerator,
+    TrainConfig,
+    TrainingDivergedError,
+    TrainReport,
+    train,
+)
+from .evaluation import Camera, compare  # noqa: F401
 
 __version__ = "0.1.0"
 
 
-def _reexport(modname, names):
-    import importlib
+def __getattr__(name):
+    # nif_cl.autosize is the module nif_cl.training.autosize, and callable:
+    # nif_cl.autosize(mesh, deformation, ...); imported on first use (nif_cl.training)
+    if name in ("autosize", "AutosizeResult"):
+        from . import training
+        return getattr(training, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-    try:
-        mod = importlib.import_module(f"{__name__}.{modname}")
-    except ModuleNotFoundError as exc:  # module not written yet in this checkout
-        if exc.name != f"{__name__}.{modname}":
-            raise
-        return
-    for n in names:
-        globals()[n] = getattr(mod, n)
-
-
-_reexport("mesh", ["Mesh", "load_mesh", "NormalizeTransform"])
-_reexport("voxelize", ["VoxelGrid", "voxelize"])
-_reexport("deform", ["Deformation", "Identity", "Twist", "Bend", "Taper", "Stretch",
-                     "SineWave", "LinearBlendSkinning", "Compose", "Parameter",
-                     "DeformationInverseError", "deformation_from_json"])
-_reexport("grid", ["DeformedGrid", "InvertedVoxelsError"])
-_reexport("bvh", ["Bvh"])
-_reexport("trace", ["TriangleTracer", "trace_reference"])
-_reexport("encoding", ["EncodingConfig", "Encoding"])
-_reexport("network", ["NetworkConfig", "Network"])
-_reexport("loss", ["LossConfig", "Loss"])
-_reexport("optim", ["OptimizerConfig", "Adam"])
-_reexport("camera", ["Camera"])
-_reexport("metrics", ["compare"])
-_reexport("field", ["FieldConfig", "NeuralField"])
-_reexport("model", ["Model", "ModelConfig", "ModelFileError", "PoseOutsideBoxError",
-                    "UnrepresentablePoseError", "preset", "PRESETS"])
-_reexport("query", ["QueryEngine"])
-_reexport("dataset", ["DatasetConfig", "SampleGenerator"])
-_reexport("train", ["TrainConfig", "TrainReport", "train", "TrainingDivergedError"])
-# nif_cl.autosize is the module, and callable: nif_cl.autosize(mesh, deformation, ...)
-_reexport("autosize", ["AutosizeResult"])
+_compat.install(__name__)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-# CLI deformation names -> nif_cl.deform.FAMILIES keys (the family names are accepted too)
+# CLI deformation names -> nif_cl.geometry.deform.FAMILIES keys (the family names are accepted too)
 DEFORMATION_ALIASES = {
     "twist": "twist", "bend": "bend", "taper": "taper", "stretch": "stretch",
     "wave": "sine_wave", "sine_wave": "sine_wave", "sine-wave": "sine_wave",
@@ -41,7 +41,7 @@ CLI_DEFORMATIONS = ("twist", "bend", "taper", "stretch", "wave", "skinning")
 #: ``render``: most pixels of one image (4096 x 4096).  A render holds every pixel's rays,
 #: query results, reference, error maps and previews in memory at once, a few hundred
 #: bytes a pixel (about 8 GiB at this bound).
-from .camera import MAX_RENDER_PIXELS  # noqa: E402  (one bound for Camera and the CLI)
+from .evaluation.camera import MAX_RENDER_PIXELS  # noqa: E402  (one bound for Camera and the CLI)
 
 
 class UserError(ValueError):
@@ -135,7 +135,7 @@ def load_mesh(spec: str):
 
 
 def make_deformation(name: str):
-    from . import deform
+    from .geometry import deform
 
     key = DEFORMATION_ALIASES.get(str(name).lower())
     if key is None or key not in deform.FAMILIES:
@@ -231,7 +231,7 @@ def save_model(model, out: Path) -> Path:
 def load_model(path, queue, mesh=None):
     """``Model.load``; with ``mesh`` (a ``--mesh`` spec) the mesh is attached
     (``Model.attach_mesh`` checks that it voxelizes to the model's occupancy)."""
-    from .model import Model
+    from .model.model import Model
 
     model = Model.load(str(_existing_file(path)), queue=queue)
     if mesh is not None:
@@ -266,8 +266,8 @@ def parse_keyframes(text, deformation):
 
 
 def _camera_for(model, thetas, width, height, azimuth, elevation):
-    from .camera import Camera
-    from .evaluate import _rest_corners
+    from .evaluation.camera import Camera
+    from .evaluation.evaluate import _rest_corners
 
     X = np.concatenate([np.asarray(model.deformation.forward(_rest_corners(model.voxels), th))
                         for th in np.atleast_2d(thetas)])
@@ -308,7 +308,7 @@ def _fmt(v):
 
 def metrics_table(result, columns=("vs_linearized", "vs_exact", "linearized_vs_exact")) -> str:
     """A short text table of an evaluation result's mean metrics."""
-    from .metrics import METRIC_NAMES
+    from .evaluation.metrics import METRIC_NAMES
 
     cols = [c for c in columns if c in result]
     rows = [k for k in METRIC_NAMES if any(k in result[c] for c in cols)]
@@ -335,7 +335,7 @@ def _cmd_train(args) -> int:
     import dataclasses
 
     from . import runtime
-    from .model import PRESETS, Model, preset
+    from .model.model import PRESETS, Model, preset
 
     if args.preset not in PRESETS:
         raise UserError(f"unknown preset {args.preset!r}; choose one of {', '.join(PRESETS)}")
@@ -347,7 +347,7 @@ def _cmd_train(args) -> int:
     q = select_device(args.device)
     if args.target_normal_deg is not None or args.target_distance_voxels is not None:
         return _train_autosize(args, mesh, deformation, q, out)
-    from .train import TrainConfig, train
+    from .training.trainer import TrainConfig, train
 
     overrides = {"resolution": args.resolution}
     if args.K is not None:
@@ -401,9 +401,9 @@ def _cmd_train(args) -> int:
 
 def _train_autosize(args, mesh, deformation, q, out) -> int:
     """``nif-cl train --target-normal-deg X --target-distance-voxels Y``: the smallest model
-    meeting the targets (:func:`nif_cl.autosize.autosize`; ``--steps`` and ``--batch-size``
+    meeting the targets (:func:`nif_cl.training.autosize.autosize`; ``--steps`` and ``--batch-size``
     per trial), saved to ``--out``, reported beside the paper default."""
-    from .autosize import autosize, default_train_config
+    from .training.autosize import autosize, default_train_config
 
     if args.target_normal_deg is None or args.target_distance_voxels is None:
         raise UserError("autosize needs both --target-normal-deg and --target-distance-voxels")
@@ -423,7 +423,7 @@ def _train_autosize(args, mesh, deformation, q, out) -> int:
 
 
 def _cmd_eval(args) -> int:
-    from .evaluate import evaluate, write_json
+    from .evaluation.evaluate import evaluate, write_json
 
     q = select_device(args.device)
     model = load_model(args.model, q, mesh=args.mesh)
@@ -450,7 +450,7 @@ def check_image_size(width, height):
 
 
 def _cmd_render(args) -> int:
-    from . import metrics, render
+    from .evaluation import metrics, render
 
     check_image_size(args.width, args.height)
     q = select_device(args.device)

@@ -7,8 +7,8 @@ import numpy as np
 import pyopencl.array as cla
 import pytest
 
-from nif_cl.optim import Adam, OptimizerConfig
-from nif_cl.params import ParameterLayout, allocate_parameters
+from nif_cl.nn.optim import Adam, OptimizerConfig
+from nif_cl.nn.params import ParameterLayout, allocate_parameters
 from nif_cl.reference.adam import AdamReference, lr_schedule, schedule_of
 
 

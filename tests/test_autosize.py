@@ -1,4 +1,4 @@
-"""nif_cl.autosize: the table sizing rule (exact vertex counts against brute force, the
+"""nif_cl.training.autosize: the table sizing rule (exact vertex counts against brute force, the
 power-of-two rule, dense levels, bad input) and the guided search (an easy scene, a sphere,
 gets a smaller model than a hard one, the dragon).  Seeded; PoCL."""
 import math
@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from nif_cl import autosize as A
-from nif_cl import data, deform
-from nif_cl.encoding import EncodingConfig
-from nif_cl.mesh import load_mesh
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.nn.encoding import EncodingConfig
+from nif_cl.geometry.mesh import load_mesh
 
 
 def _brute_touched(occ, res, F, c=math.pi, n=17):
@@ -125,8 +126,8 @@ def test_table_size_rule_bad_input():
 
 
 def test_config_nbytes_matches_model():
-    from nif_cl.model import Model
-    from nif_cl.voxelize import voxelize
+    from nif_cl.model.model import Model
+    from nif_cl.geometry.voxelize import voxelize
 
     mesh, tf = data.load("teapot").normalized(16)
     vox = voxelize(mesh, 16)

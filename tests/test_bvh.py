@@ -1,4 +1,4 @@
-"""LBVH on the device (cl/bvh.cl, nif_cl.bvh) against its host twin (nif_cl.reference.bvh).
+"""LBVH on the device (cl/bvh.cl, nif_cl.rt.bvh) against its host twin (nif_cl.reference.bvh).
 
 Morton codes, sort order, hierarchy and bounds are integer or min/max work (the codes are
 defined on correctly rounded float32 +,-,*), so device and reference must agree EXACTLY:
@@ -11,7 +11,7 @@ import pyopencl.array as cla
 import pytest
 
 from nif_cl import runtime
-from nif_cl.bvh import Bvh, BvhStackOverflowError, prepare_rays
+from nif_cl.rt.bvh import Bvh, BvhStackOverflowError, prepare_rays
 from nif_cl.reference import bvh as ref
 
 KEYS = ("codes", "order", "sorted_codes", "child", "parent", "lower", "upper")

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from nif_cl.camera import Camera
+from nif_cl.evaluation.camera import Camera
 
 
 def test_rays_unit_and_centre_on_target():

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from nif_cl import cli, evaluate as ev
+from nif_cl import cli
+from nif_cl.evaluation import evaluate as ev
 
 ROOT = Path(__file__).resolve().parents[1]
 R = 8
@@ -81,7 +82,7 @@ def test_render_pose_with_reference(trained, capsys, tmp_path):
               "render_ref_depth.png", "render_err_distance.png", "render_err_normal.png",
               "render_err_albedo.png", "render_err_hit.png"):
         assert n in names, (n, sorted(names))
-    from nif_cl import images
+    from nif_cl.evaluation import images
 
     ch = images.read_exr(out_dir / "render_ref.exr")
     assert ch["hit"].shape[:2] == (16, 24)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import nif_cl.data as data
-from nif_cl.mesh import Mesh
+from nif_cl.geometry.mesh import Mesh
 
 DATA_DIR = Path(data.__file__).resolve().parent
 REPO = Path(__file__).resolve().parent.parent  # the checkout holding setup.cfg

@@ -1,15 +1,16 @@
-"""Training data (nif_cl.dataset): targets against the device ground truth on the same
+"""Training data (nif_cl.training.dataset): targets against the device ground truth on the same
 segments, the windows inference meets, ray kinds, resumed long rays, the memory budget and
 bad input.  Seeded; R = 16 on the bundled default scene under a twist; a few seconds."""
 import numpy as np
 import pytest
 
-from nif_cl import data, deform
-from nif_cl.dataset import (DatasetConfig, MemoryBudgetError, SampleGenerator, Samples,
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.training.dataset import (DatasetConfig, MemoryBudgetError, SampleGenerator, Samples,
                             deformed_bounds, sample_poses)
-from nif_cl.ground_truth import GroundTruth
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import voxelize
+from nif_cl.rt.ground_truth import GroundTruth
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import voxelize
 
 R = 16
 

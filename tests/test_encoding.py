@@ -11,8 +11,8 @@ import numpy as np
 import pyopencl.array as cla
 import pytest
 
-from nif_cl.encoding import Encoding, EncodingConfig, assemble_window, write_flags_host
-from nif_cl.params import ParameterLayout, allocate_parameters
+from nif_cl.nn.encoding import Encoding, EncodingConfig, assemble_window, write_flags_host
+from nif_cl.nn.params import ParameterLayout, allocate_parameters
 from nif_cl.reference import encoding as R
 
 # A small config with one dense level (res 8: 9^3 = 729 <= 4096) and two hashed ones

@@ -1,4 +1,4 @@
-"""nif_cl.evaluate: held-out poses, rays, both references, metrics, JSON (PoCL, seeded).
+"""nif_cl.evaluation.evaluate: held-out poses, rays, both references, metrics, JSON (PoCL, seeded).
 
 Oracle "models" (stand-ins whose ``trace`` returns a reference tracer's answer) pin the
 plumbing: an oracle of the exact tracer must get zero error vs the exact mesh, an oracle of
@@ -11,11 +11,13 @@ import json
 import numpy as np
 import pytest
 
-from nif_cl import data, deform, evaluate as ev
-from nif_cl.ground_truth import GroundTruth
-from nif_cl.trace import trace_reference
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import voxelize
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.evaluation import evaluate as ev
+from nif_cl.rt.ground_truth import GroundTruth
+from nif_cl.rt.trace import trace_reference
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import voxelize
 
 R = 16
 
@@ -165,7 +167,7 @@ def test_sample_rays_kinds_and_determinism(scene):
     assert not inside[kind == 0].any() and inside[kind == 2].all()
     # held-out poses: the stream differs from a bare-seed generator (what training uses)
     # and from the trainer's validation stream
-    from nif_cl.train import VALIDATION_STREAM
+    from nif_cl.training.trainer import VALIDATION_STREAM
 
     assert ev.EVAL_STREAM != VALIDATION_STREAM
     p, _ = ev.sample_poses(twist, 4, 0)
@@ -210,8 +212,8 @@ def test_json_is_strict_and_atomic(tmp_path, scene):
 def test_evaluate_tiny_trained_model(scene):
     """The real path: a tiny trained `proposed` model gives finite metrics for both
     references and a measured query speed."""
-    from nif_cl.model import Model, preset
-    from nif_cl.train import TrainConfig, train
+    from nif_cl.model.model import Model, preset
+    from nif_cl.training.trainer import TrainConfig, train
 
     raw, mesh, tf, vox = scene
     model = Model(raw, deform.Twist(), preset("proposed", resolution=R), seed=0)

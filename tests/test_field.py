@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from nif_cl.encoding import EncodingConfig
-from nif_cl.field import LOGIT_RANGE, FieldConfig, NeuralField
-from nif_cl.loss import LossConfig
-from nif_cl.network import NetworkConfig
-from nif_cl.optim import OptimizerConfig
+from nif_cl.nn.encoding import EncodingConfig
+from nif_cl.nn.field import LOGIT_RANGE, FieldConfig, NeuralField
+from nif_cl.nn.loss import LossConfig
+from nif_cl.nn.network import NetworkConfig
+from nif_cl.nn.optim import OptimizerConfig
 from nif_cl.reference import encoding as ref_enc
 from nif_cl.reference import mlp as ref_mlp
 from nif_cl.reference.trainer import ReferenceTrainer, reference_layout

@@ -58,15 +58,16 @@ from hypothesis import HealthCheck, given, seed as hypothesis_seed, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from nif_cl import data, deform
-from nif_cl.camera import MAX_RENDER_PIXELS, Camera
-from nif_cl.deform import DeformationInverseError  # noqa: F401  (a documented ValueError)
-from nif_cl.grid import DeformedGrid, InvertedVoxelsError  # noqa: F401
-from nif_cl.mesh import Mesh, MeshError, SUPPORTED_FORMATS, load_mesh
-from nif_cl.model import Model, ModelConfig, ModelFileError, preset
-from nif_cl.trace import BvhStackOverflowError, TriangleTracer, trace_reference
-from nif_cl.train import MAX_SIZES, TrainConfig
-from nif_cl.voxelize import voxelize
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.evaluation.camera import MAX_RENDER_PIXELS, Camera
+from nif_cl.geometry.deform import DeformationInverseError  # noqa: F401  (a documented ValueError)
+from nif_cl.geometry.grid import DeformedGrid, InvertedVoxelsError  # noqa: F401
+from nif_cl.geometry.mesh import Mesh, MeshError, SUPPORTED_FORMATS, load_mesh
+from nif_cl.model.model import Model, ModelConfig, ModelFileError, preset
+from nif_cl.rt.trace import BvhStackOverflowError, TriangleTracer, trace_reference
+from nif_cl.training.trainer import MAX_SIZES, TrainConfig
+from nif_cl.geometry.voxelize import voxelize
 
 R = 8
 #: a call slower than this fails (a kernel build for a new configuration takes 1-3 s)
@@ -399,8 +400,8 @@ def tracer() -> TriangleTracer:
 @functools.cache
 def fuzz_model_bytes() -> bytes:
     """A small model file (a 2^10-entry hash grid: 85 KB), twist family."""
-    from nif_cl.encoding import EncodingConfig
-    from nif_cl.field import FieldConfig
+    from nif_cl.nn.encoding import EncodingConfig
+    from nif_cl.nn.field import FieldConfig
 
     cfg = preset("proposed", resolution=R,
                  field=FieldConfig(encoding=EncodingConfig(log2_hashmap_size=10)))
@@ -840,7 +841,7 @@ json_value = st.recursive(json_leaf, lambda c: st.one_of(
 def _network_floats(field):
     """A bound on the floats a FieldConfig dict would allocate, or None when it is not one
     (computed with the config classes alone: nothing is allocated)."""
-    from nif_cl.field import FieldConfig
+    from nif_cl.nn.field import FieldConfig
 
     try:
         fc = FieldConfig.from_dict(field)
@@ -935,7 +936,7 @@ sizes = st.one_of(st.integers(-5, 5000), st.integers(-(2 ** 80), 2 ** 80),
 
 @prop(80, field=st.sampled_from(_TRAIN_INTS), value=sizes)
 def prop_train_config(field, value):
-    """TrainConfig: every integer field; sizes above nif_cl.train.MAX_SIZES refused at once."""
+    """TrainConfig: every integer field; sizes above nif_cl.training.trainer.MAX_SIZES refused at once."""
     out = attempt(TrainConfig, **{field: value}, seconds=1.0, nbytes=50 << 20)
     if out.ok:
         v = getattr(out.result, field)
@@ -954,8 +955,8 @@ def prop_model_config(field, value):
     """ModelConfig / EncodingConfig / FieldConfig sizes: refused, or within the bounds
     their docstrings give (resolution <= 1024, table floats < 2^31, ...).  Only the config
     is made; nothing is allocated."""
-    from nif_cl.encoding import EncodingConfig
-    from nif_cl.field import FieldConfig
+    from nif_cl.nn.encoding import EncodingConfig
+    from nif_cl.nn.field import FieldConfig
 
     if field in _MODEL_SIZES:
         out = attempt(ModelConfig, **{field: value}, seconds=1.0, nbytes=50 << 20)
@@ -976,7 +977,7 @@ def physical_memory(nbytes):
     that voxelize's memory bound is exercised without allocating gigabytes."""
     import importlib
 
-    vx = importlib.import_module("nif_cl.voxelize")
+    vx = importlib.import_module("nif_cl.geometry.voxelize")
     old = vx._physical_memory
     vx._physical_memory = lambda: nbytes
     try:
@@ -1014,7 +1015,7 @@ def prop_camera(width, height, eye, up, fov, render):
     """Camera + render: refused (ValueError / TypeError) or a camera whose rays are
     ``(width*height, 3)``, finite, unit; rendering a small one gives ``(H, W)`` images; a
     huge image is refused with a clear error, not a MemoryError."""
-    from nif_cl.render import render as render_image
+    from nif_cl.evaluation.render import render as render_image
 
     out = attempt(Camera, eye=eye, up=up, fov_deg=fov, width=width, height=height)
     if not out.ok:
@@ -1081,7 +1082,7 @@ def test_every_property_is_a_test():
 def test_step_guard_is_not_silent():
     """A traverser with a tiny step guard: Model.trace warns, naming the step guard (never
     a silent status flag), and counts the rays in last_query_stats."""
-    from nif_cl.traverse import Traverser
+    from nif_cl.rt.traverse import Traverser
 
     m = Model(default_scene(), deform.Twist(), preset("proposed", resolution=R), seed=0)
     m._traverser = Traverser(m.voxels, m.queue, max_segments=m.max_segments, max_steps=3)
@@ -1094,7 +1095,7 @@ def test_step_guard_is_not_silent():
 
 def test_stack_overflow_is_not_silent():
     """A tracer with a one-entry traversal stack raises BvhStackOverflowError rather than
-    returning a possibly wrong answer (nif_cl.trace docstring)."""
+    returning a possibly wrong answer (nif_cl.rt.trace docstring)."""
     m = rest_mesh()
     tr = TriangleTracer(m.vertices, m.faces, stack_size=1)
     o, d = reference_rays()

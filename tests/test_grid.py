@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl.grid import FACE_NORMALS, DeformedGrid, InvertedVoxelsError
-from nif_cl.voxelize import voxelize
+from nif_cl.geometry.grid import FACE_NORMALS, DeformedGrid, InvertedVoxelsError
+from nif_cl.geometry.voxelize import voxelize
 
 
 # --------------------------------------------------------------------------- test deformations

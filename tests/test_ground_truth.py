@@ -4,12 +4,13 @@ and bad input.  Seeded; runs in a few seconds."""
 import numpy as np
 import pytest
 
-from nif_cl import data, deform
-from nif_cl.ground_truth import GroundTruth
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.rt.ground_truth import GroundTruth
 from nif_cl.reference import ground_truth as rg
-from nif_cl.trace import TriangleTracer, trace_reference
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import voxelize
+from nif_cl.rt.trace import TriangleTracer, trace_reference
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import voxelize
 
 R = 16
 

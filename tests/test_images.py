@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from nif_cl import images
+from nif_cl.evaluation import images
 
 
 def test_exr_round_trip_by_name(tmp_path):

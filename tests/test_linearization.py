@@ -18,11 +18,12 @@ would compare different deformed shapes.)
 import numpy as np
 import pytest
 
-from nif_cl import data, deform
-from nif_cl.ground_truth import GroundTruth
-from nif_cl.trace import trace_reference
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import voxelize
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.rt.ground_truth import GroundTruth
+from nif_cl.rt.trace import trace_reference
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import voxelize
 
 RESOLUTIONS = (16, 32, 64)
 N_RAYS = 30_000

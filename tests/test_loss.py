@@ -1,4 +1,4 @@
-"""Multi-task loss (nif_cl.loss; arithmetic inside cl/mlp.cl's training kernel) against
+"""Multi-task loss (nif_cl.nn.loss; arithmetic inside cl/mlp.cl's training kernel) against
 its float64 twin (nif_cl.reference.loss), the twin against central finite differences,
 every baseline switch, hit-only masking and the bad-sample / non-finite flags."""
 import json
@@ -7,9 +7,9 @@ import numpy as np
 import pyopencl.array as cla
 import pytest
 
-from nif_cl.loss import (LOSS_OUT, LOSS_OUT_SIZE, TASKS, Loss, LossConfig, check_targets,
+from nif_cl.nn.loss import (LOSS_OUT, LOSS_OUT_SIZE, TASKS, Loss, LossConfig, check_targets,
                          pack_targets)
-from nif_cl.network import Network, NetworkConfig
+from nif_cl.nn.network import Network, NetworkConfig
 from nif_cl.reference import loss as rl
 from nif_cl.reference import mlp as rm
 

@@ -1,4 +1,4 @@
-"""nif_cl.mesh: loading, materials, albedo lookup, normalization, bad input.
+"""nif_cl.geometry.mesh: loading, materials, albedo lookup, normalization, bad input.
 
 Every mesh file here is written by the test into tmp_path; random data is seeded.
 """
@@ -10,7 +10,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from nif_cl.mesh import (
+from nif_cl.geometry.mesh import (
     DEFAULT_COLOR,
     DegenerateTrianglesWarning,
     Mesh,

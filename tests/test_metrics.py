@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from nif_cl import metrics
+from nif_cl.evaluation import metrics
 
 
 def _res(hit, t=None, normal=None, albedo=None, material=None):

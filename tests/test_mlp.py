@@ -1,4 +1,4 @@
-"""Fused MLP (cl/mlp.cl, nif_cl.network) against its float64 twin (nif_cl.reference.mlp),
+"""Fused MLP (cl/mlp.cl, nif_cl.nn.network) against its float64 twin (nif_cl.reference.mlp),
 and the twin's backward against central finite differences.
 
 Tolerances: the device computes in float32 and the twin in float64.  For the forward
@@ -17,8 +17,8 @@ import numpy as np
 import pyopencl.array as cla
 import pytest
 
-from nif_cl.loss import LOSS_OUT, LOSS_OUT_SIZE, Loss, LossConfig, LossTerms
-from nif_cl.network import SUPPORTED_WIDTHS, Network, NetworkConfig, default_rows
+from nif_cl.nn.loss import LOSS_OUT, LOSS_OUT_SIZE, Loss, LossConfig, LossTerms
+from nif_cl.nn.network import SUPPORTED_WIDTHS, Network, NetworkConfig, default_rows
 from nif_cl.reference import mlp as rm
 
 U32 = 2.0 ** -24  # float32 unit roundoff
@@ -467,7 +467,7 @@ def test_train_options_accumulate_offsets_strides_determinism(queue):
                    accumulate=False)
     np.testing.assert_array_equal(gd.get(), g1)
     np.testing.assert_array_equal(dxs.get(), d1)
-    # the default (accumulate=True, the nif_cl.params contract) adds onto what is there
+    # the default (accumulate=True, the nif_cl.nn.params contract) adds onto what is there
     net.train_step(loss, pd, gd, xs, t, lab, mlp_offset=off_m, loss_offset=off_l, d_inputs=dxs)
     g2 = gd.get()
     blocks = np.r_[off_l:off_l + 5, off_m:off_m + net.n_params]
@@ -537,7 +537,7 @@ def test_train_bad_arguments(queue):
     with pytest.raises(ValueError, match="grads holds"):
         net.train_step(loss, pd, cla.zeros(queue, 10, np.float32), x, t, lab,
                        loss_offset=net.n_params)
-    with pytest.raises(TypeError, match="nif_cl.loss.Loss"):
+    with pytest.raises(TypeError, match="nif_cl.nn.loss.Loss"):
         net.train_step(LossConfig(), pd, gd, x, t, lab, loss_offset=net.n_params)
     with pytest.raises(ValueError, match="labels must be integers"):
         net.train_step(loss, pd, gd, x, t, lab.astype(np.float32), loss_offset=net.n_params)

@@ -1,4 +1,4 @@
-"""The model (nif_cl.model): presets and config round trips, the query machinery (sliding
+"""The model (nif_cl.model.model): presets and config round trips, the query machinery (sliding
 windows, reconstruction, normals, chunking, rays that start inside the grid) driven by an
 exact oracle in place of the network, occluded vs trace, bad input, sizes, and the model
 file (bit-identical round trip, truncated / flipped / wrong-version files).  Seeded; R = 16
@@ -9,13 +9,14 @@ import struct
 import numpy as np
 import pytest
 
-from nif_cl import data, deform
-from nif_cl.dataset import DatasetConfig, linearized_first_hit, sample_rays, deformed_bounds
-from nif_cl.grid import InvertedVoxelsError
-from nif_cl.ground_truth import GroundTruth
-from nif_cl.model import (FORMAT_VERSION, PRESETS, Model, ModelConfig, ModelFileError,
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.training.dataset import DatasetConfig, linearized_first_hit, sample_rays, deformed_bounds
+from nif_cl.geometry.grid import InvertedVoxelsError
+from nif_cl.rt.ground_truth import GroundTruth
+from nif_cl.model.model import (FORMAT_VERSION, PRESETS, Model, ModelConfig, ModelFileError,
                           preset)
-from nif_cl.trace import TriangleTracer
+from nif_cl.rt.trace import TriangleTracer
 
 R = 16
 
@@ -85,7 +86,7 @@ def rays_for(model, theta, n, rng, mix):
     b = deformed_bounds(model.deformation, th, tr.rest_corners)
     cfg = DatasetConfig(outside_fraction=mix[0], secondary_fraction=mix[1],
                         interior_fraction=mix[2])
-    from nif_cl.dataset import kind_counts
+    from nif_cl.training.dataset import kind_counts
     o, d, tmin, kind = sample_rays(kind_counts(n, cfg.fractions), np.zeros(n, np.int64),
                                    model.deformation, th, b, model.mesh, R, rng, cfg)
     return o, d, tmin, kind
@@ -132,7 +133,7 @@ def test_trace_with_oracle_equals_linearized_ground_truth(raw_mesh, K):
     rng = np.random.default_rng(40 + K)
     o, d, tmin, kind = rays_for(m, theta, 3000, rng, (0.4, 0.3, 0.3))
     pred = m.trace(o, d, theta, tmin=tmin, chunk=1024)
-    from nif_cl.traverse import Traverser
+    from nif_cl.rt.traverse import Traverser
     tr = Traverser(m.voxels, max_segments=256).set_pose(m.deformation, theta)
     ref = linearized_first_hit(tr, GroundTruth(m.voxels, m.mesh), o, d, tmin)
     assert ref["hit"].sum() > 1000
@@ -286,7 +287,7 @@ def test_normalization_and_transform(raw_mesh):
 def saved(model, tmp_path_factory):
     # move the parameters off their initial values with a few real steps, so a load that
     # silently fell back to a fresh init would not match
-    from nif_cl.train import TrainConfig, train
+    from nif_cl.training.trainer import TrainConfig, train
     train(model, TrainConfig(steps=40, batch_size=2048, validate_every=0, progress=False,
                              dataset=DatasetConfig(rays_per_chunk=2048, poses_per_chunk=2)))
     p = tmp_path_factory.mktemp("model") / "m.nif"

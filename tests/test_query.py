@@ -1,4 +1,4 @@
-"""The query engine (nif_cl.query.QueryEngine, cl/query.cl) against its float64 twin, the
+"""The query engine (nif_cl.model.query.QueryEngine, cl/query.cl) against its float64 twin, the
 host-window path (nif_cl.reference.query.query_windows: Traverser segments, host windows,
 NeuralField.infer, float64 reconstruction and J^-T normals): the windows query_advance
 writes are exactly the traversal's segments (K = 1, 2, 3); Model.trace / occluded equal the
@@ -8,14 +8,15 @@ two threads sharing a model.  Seeded; R = 16 on the bundled default scene."""
 import numpy as np
 import pytest
 
-from nif_cl import data, deform
-from nif_cl.dataset import DatasetConfig, deformed_bounds, kind_counts, sample_rays
-from nif_cl.model import Model, preset
-from nif_cl.query import QueryEngine
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.training.dataset import DatasetConfig, deformed_bounds, kind_counts, sample_rays
+from nif_cl.model.model import Model, preset
+from nif_cl.model.query import QueryEngine
 from nif_cl.reference import query as refq
 from nif_cl.reference import windows as ref
-from nif_cl.traverse import Traverser
-from nif_cl.windows import Windows, enumerate_windows
+from nif_cl.rt.traverse import Traverser
+from nif_cl.rt.windows import Windows, enumerate_windows
 
 R = 16
 
@@ -294,7 +295,7 @@ def test_fast_normals_equal_plain_formula():
     coordinates (points on and past the voxel's faces), with zero normals, and through the
     (pose, voxel) form.  Exact equality is the claim (a difference means the results of
     Model.trace's normals changed)."""
-    from nif_cl.windows import rest_to_deformed_normal
+    from nif_cl.rt.windows import rest_to_deformed_normal
 
     rng = np.random.default_rng(17)
     N, m, Rr = 300, 20000, 16
@@ -350,7 +351,7 @@ def test_pose_outside_box_warns_or_raises_and_unrepresentable_raises(mesh):
     poses in the box pass silently."""
     import warnings as _w
 
-    from nif_cl.model import PoseOutsideBoxError, UnrepresentablePoseError
+    from nif_cl.model.model import PoseOutsideBoxError, UnrepresentablePoseError
 
     m = Model(mesh, deform.Twist(), preset("proposed", resolution=R))
     o = np.array([[0.5, -2.0, 0.5]])

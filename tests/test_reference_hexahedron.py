@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl.grid import DeformedGrid
+from nif_cl.geometry.grid import DeformedGrid
 from nif_cl.reference.hexahedron import (brute_force_segments, brute_force_segments_many,
                                          ray_hexahedron, ray_triangles)
-from nif_cl.voxelize import VoxelGrid, voxelize
+from nif_cl.geometry.voxelize import VoxelGrid, voxelize
 
 
 # --------------------------------------------------------------------------- helpers

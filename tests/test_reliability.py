@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from nif_cl import cli
-from nif_cl.images import atomic_path
+from nif_cl.evaluation.images import atomic_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -113,7 +113,7 @@ def no_training(monkeypatch):
     """Fails the test if training (or mesh loading) starts."""
     import importlib
 
-    train_module = importlib.import_module("nif_cl.train")
+    train_module = importlib.import_module("nif_cl.training.trainer")
     calls = []
 
     def trap(*a, **k):
@@ -154,7 +154,7 @@ def test_train_unwritable_out_fails_before_training(tmp_path, capsys, no_trainin
 
 
 def test_train_save_failure_falls_back_and_says_where(tmp_path, capsys, monkeypatch):
-    from nif_cl.model import Model
+    from nif_cl.model.model import Model
 
     out = tmp_path / "out" / "model.nif"
     real_save = Model.save
@@ -195,7 +195,7 @@ def test_render_refuses_huge_image_with_one_line(tmp_path, capsys):
 # --------------------------------------------------------------------------- TrainConfig
 
 def test_train_config_bounds_sizes():
-    from nif_cl.train import MAX_SIZES, TrainConfig
+    from nif_cl.training.trainer import MAX_SIZES, TrainConfig
 
     for name in ("batch_size", "val_rays", "n_val_poses"):
         with pytest.raises(ValueError, match=rf"TrainConfig\.{name} = 1000000000000 is too "
@@ -205,8 +205,8 @@ def test_train_config_bounds_sizes():
 
 
 def test_numpy_scalars_accepted_in_configs():
-    from nif_cl.optim import OptimizerConfig
-    from nif_cl.train import TrainConfig
+    from nif_cl.nn.optim import OptimizerConfig
+    from nif_cl.training.trainer import TrainConfig
 
     c = TrainConfig(learning_rate=np.float32(0.01), batch_size=np.int64(64),
                     steps=np.int32(3), loss_limit=np.float64(1e5),
@@ -233,7 +233,7 @@ def test_voxelize_refuses_grids_that_do_not_fit(monkeypatch):
 
     from nif_cl import data
 
-    vx = importlib.import_module("nif_cl.voxelize")
+    vx = importlib.import_module("nif_cl.geometry.voxelize")
     mesh, _ = data.load("default").normalized(16)
     monkeypatch.setattr(vx, "_physical_memory", lambda: 16 << 30)
     t0 = time.perf_counter()
@@ -254,8 +254,9 @@ def test_voxelize_refuses_grids_that_do_not_fit(monkeypatch):
 # --------------------------------------------------------------------------- model files
 
 def _model_bytes():
-    from nif_cl import data, deform
-    from nif_cl.model import Model, preset
+    from nif_cl import data
+    from nif_cl.geometry import deform
+    from nif_cl.model.model import Model, preset
 
     m = Model(data.load("default"), deform.Twist(), preset("proposed", resolution=8), seed=0)
     return m.to_bytes()
@@ -332,7 +333,7 @@ MALFORMED = {
 
 
 def test_malformed_header_with_valid_checksum_is_model_file_error(model_bytes):
-    from nif_cl.model import Model, ModelFileError
+    from nif_cl.model.model import Model, ModelFileError
 
     Model.from_bytes(model_bytes)                      # the unedited file loads
     for name, (edit, needle) in MALFORMED.items():
@@ -357,8 +358,8 @@ def test_from_bytes_checks_the_declared_network_before_building_it(model_bytes,
     """A header declaring a larger network than the stored floats (valid checksum) is
     refused from the configs alone: the NeuralField is never constructed (it used to be,
     allocating what the header declared: ~1-3.6 GB from an 85 KB file)."""
-    import nif_cl.field
-    from nif_cl.model import Model, ModelFileError
+    import nif_cl.nn.field
+    from nif_cl.model.model import Model, ModelFileError
 
     def grow(h):
         for enc in (h["config"]["field"]["encoding"], h["field_config"]["encoding"]):
@@ -366,13 +367,13 @@ def test_from_bytes_checks_the_declared_network_before_building_it(model_bytes,
         return h
 
     built = []
-    real = nif_cl.field.NeuralField.__init__
+    real = nif_cl.nn.field.NeuralField.__init__
 
     def spy(self, *a, **kw):
         built.append(1)
         return real(self, *a, **kw)
 
-    monkeypatch.setattr(nif_cl.field.NeuralField, "__init__", spy)
+    monkeypatch.setattr(nif_cl.nn.field.NeuralField, "__init__", spy)
     t0 = time.perf_counter()
     with pytest.raises(ModelFileError, match=r"m\.nif: the parameters \(\d+ floats\) do not "
                                              r"match the network this config builds"):
@@ -385,7 +386,7 @@ def test_from_bytes_checks_the_declared_network_before_building_it(model_bytes,
 def test_from_bytes_stored_layout_must_describe_the_stored_floats(model_bytes):
     """16 extra floats (count raised to match, checksum valid): the stored layout no longer
     describes the stored floats -> ModelFileError before anything is built."""
-    from nif_cl.model import Model, ModelFileError
+    from nif_cl.model.model import Model, ModelFileError
 
     magic, version, hlen = struct.unpack_from("<8sIQ", model_bytes, 0)
     hdr = json.loads(model_bytes[20:20 + hlen])
@@ -399,7 +400,7 @@ def test_from_bytes_stored_layout_must_describe_the_stored_floats(model_bytes):
 
 
 def test_load_is_bounded(tmp_path, model_bytes):
-    from nif_cl.model import Model, ModelFileError
+    from nif_cl.model.model import Model, ModelFileError
 
     t0 = time.perf_counter()
     with pytest.raises(ModelFileError, match="/dev/zero: not a model file: it is a device"):
@@ -434,7 +435,7 @@ def test_freq_scale_bounded_by_float32_kernel():
     """freq_scale·2^(F-1) above 2^24 (MAX_BAND_FREQUENCY) is refused by EncodingConfig with
     a ValueError that states the limit (1e300 used to reach the kernel as FREQ_SCALE=inff
     and fail the build with KernelBuildError); the bound itself is allowed."""
-    from nif_cl.encoding import MAX_BAND_FREQUENCY, EncodingConfig
+    from nif_cl.nn.encoding import MAX_BAND_FREQUENCY, EncodingConfig
 
     assert MAX_BAND_FREQUENCY == 2.0 ** 24
     for kw in (dict(freq_scale=1e300), dict(freq_scale=3.5e38), dict(freq_scale=1e30),
@@ -451,8 +452,8 @@ def test_freq_scale_bounded_by_float32_kernel():
 
 
 def test_camera_checks_sizes_and_vectors():
-    from nif_cl import camera
-    from nif_cl.camera import MAX_RENDER_PIXELS, Camera
+    from nif_cl.evaluation import camera
+    from nif_cl.evaluation.camera import MAX_RENDER_PIXELS, Camera
 
     assert cli.MAX_RENDER_PIXELS is camera.MAX_RENDER_PIXELS == 4096 * 4096   # one bound
     t0 = time.perf_counter()
@@ -489,7 +490,7 @@ def test_camera_checks_sizes_and_vectors():
 # --------------------------------------------------------------------------- mesh files
 
 def test_mesh_file_errors_are_clear(tmp_path):
-    from nif_cl.mesh import MeshError, load_mesh
+    from nif_cl.geometry.mesh import MeshError, load_mesh
 
     flat = tmp_path / "flat.ply"
     flat.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n"
@@ -514,7 +515,7 @@ def test_mesh_file_errors_are_clear(tmp_path):
                                           (1e-100, "too small.*underflow")])
 def test_mesh_overflow_and_underflow_are_named(scale, needle):
     from nif_cl import data
-    from nif_cl.mesh import MeshError, load_mesh
+    from nif_cl.geometry.mesh import MeshError, load_mesh
 
     m = data.load("teapot")
     with pytest.raises(MeshError, match=needle):
@@ -523,7 +524,7 @@ def test_mesh_overflow_and_underflow_are_named(scale, needle):
 
 def test_mesh_within_supported_scales_still_loads():
     from nif_cl import data
-    from nif_cl.mesh import load_mesh
+    from nif_cl.geometry.mesh import load_mesh
 
     m = data.load("teapot")
     ref = load_mesh((m.vertices, m.faces))
@@ -575,7 +576,7 @@ def _sphere_rays(rng, n):
                                           (1e-15, 0.0), (1e-14, 2.5e-13), (1e-25, 1e-24)])
 def test_tracer_is_scale_invariant(queue, scale, offset):
     from nif_cl.reference import triangle as reftri
-    from nif_cl.trace import TriangleTracer
+    from nif_cl.rt.trace import TriangleTracer
 
     V0, F = _sphere()
     o0, d = _sphere_rays(np.random.default_rng(31), 300)
@@ -608,7 +609,7 @@ def test_tracer_is_scale_invariant(queue, scale, offset):
 
 
 def test_tracer_ordinary_mesh_untouched(queue):
-    from nif_cl.trace import TriangleTracer
+    from nif_cl.rt.trace import TriangleTracer
 
     V, F = _sphere()
     tr = TriangleTracer(V * 100.0 + 5.0, F, queue=queue)
@@ -617,7 +618,7 @@ def test_tracer_ordinary_mesh_untouched(queue):
 
 
 def test_tracer_refuses_unservable_scales(queue):
-    from nif_cl.trace import TriangleTracer
+    from nif_cl.rt.trace import TriangleTracer
 
     V, F = _sphere()
     with pytest.raises(ValueError, match="beyond 1e\\+30 are not supported"):
@@ -627,7 +628,7 @@ def test_tracer_refuses_unservable_scales(queue):
 
 
 def test_tracer_interval_rule_matches_model(queue):
-    from nif_cl.trace import TriangleTracer
+    from nif_cl.rt.trace import TriangleTracer
 
     V, F = _sphere()
     tr = TriangleTracer(V, F, queue=queue)

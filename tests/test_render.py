@@ -3,9 +3,9 @@ pixels land where they should, files have named channels, animation writes every
 import numpy as np
 import pytest
 
-from nif_cl import images, render
-from nif_cl.camera import Camera
-from nif_cl.deform import Stretch
+from nif_cl.evaluation import images, render
+from nif_cl.evaluation.camera import Camera
+from nif_cl.geometry.deform import Stretch
 
 
 class SphereModel:

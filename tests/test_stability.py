@@ -9,14 +9,16 @@ import warnings
 import numpy as np
 import pytest
 
-from nif_cl import data, deform, evaluate as ev, metrics
-from nif_cl.dataset import DatasetConfig
-from nif_cl.ground_truth import GroundTruth
-from nif_cl.mesh import load_mesh
-from nif_cl.model import Model, preset
-from nif_cl.train import TrainConfig, TrainingDivergedError, train
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import winding_number
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.evaluation import evaluate as ev, metrics
+from nif_cl.training.dataset import DatasetConfig
+from nif_cl.rt.ground_truth import GroundTruth
+from nif_cl.geometry.mesh import load_mesh
+from nif_cl.model.model import Model, preset
+from nif_cl.training.trainer import TrainConfig, TrainingDivergedError, train
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import winding_number
 
 R = 16
 THETA = np.array([1.3])        # a held-out twist pose (rad across the cube)

@@ -1,4 +1,4 @@
-"""Exact reference tracer (cl/trace.cl, nif_cl.trace) against the float64 brute force
+"""Exact reference tracer (cl/trace.cl, nif_cl.rt.trace) against the float64 brute force
 (nif_cl.reference.triangle), watertightness, bad input, and trace_reference with stand-in
 meshes and deformations whose answers are known analytically.
 
@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl.bvh import BvhStackOverflowError, prepare_rays
+from nif_cl.rt.bvh import BvhStackOverflowError, prepare_rays
 from nif_cl.reference import bvh as refbvh
 from nif_cl.reference import triangle as reftri
-from nif_cl.trace import (TriangleTracer, clear_tracer_cache, deformed_vertex_normals,
+from nif_cl.rt.trace import (TriangleTracer, clear_tracer_cache, deformed_vertex_normals,
                           trace_reference, _tracer_cache)
 
 T_REL = 2e-6
@@ -423,7 +423,7 @@ def test_bad_meshes_raise_clear_errors(queue):
 # ------------------------------------------------------------------ trace_reference
 
 class StandInMesh:
-    """The duck-typed mesh trace_reference needs (nif_cl.mesh is written elsewhere)."""
+    """The duck-typed mesh trace_reference needs (nif_cl.geometry.mesh is written elsewhere)."""
 
     def __init__(self, V, F, normals=True):
         self.vertices = np.asarray(V, dtype=np.float64)

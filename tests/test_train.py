@@ -1,4 +1,4 @@
-"""The trainer (nif_cl.train): end to end on a small config (held-out-pose metrics against
+"""The trainer (nif_cl.training.trainer): end to end on a small config (held-out-pose metrics against
 stated loose bounds and against a network that always says "miss"), the divergence guard
 (an injected NaN restores the last good state and lowers the learning rate), determinism,
 checkpoints and bad input.  Seeded; R = 16, the bundled default scene under a twist."""
@@ -7,10 +7,11 @@ import warnings
 import numpy as np
 import pytest
 
-from nif_cl import data, deform
-from nif_cl.dataset import DatasetConfig
-from nif_cl.model import Model, preset
-from nif_cl.train import TrainConfig, TrainingDivergedError, train
+from nif_cl import data
+from nif_cl.geometry import deform
+from nif_cl.training.dataset import DatasetConfig
+from nif_cl.model.model import Model, preset
+from nif_cl.training.trainer import TrainConfig, TrainingDivergedError, train
 
 R = 16
 

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl import deform
-from nif_cl.grid import DeformedGrid, InvertedVoxelsError
-from nif_cl.mesh import load_mesh
+from nif_cl.geometry import deform
+from nif_cl.geometry.grid import DeformedGrid, InvertedVoxelsError
+from nif_cl.geometry.mesh import load_mesh
 from nif_cl.reference import hexahedron as hx
 from nif_cl.reference import traverse as rt
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import voxelize
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import voxelize
 
 # A segment shorter than this (ray units; the deformed object spans about 1) may be missing
 # on one side: the kernel drops crossings shorter than its tolerance eps = 1e-5 (1 + |o| +

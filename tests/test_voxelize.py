@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl.voxelize import (VoxelGrid, corner_inside, triangle_box_overlap, voxelize,
+from nif_cl.geometry.voxelize import (VoxelGrid, corner_inside, triangle_box_overlap, voxelize,
                              winding_number)
 
 

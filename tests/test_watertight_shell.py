@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl import deform
-from nif_cl.grid import DeformedGrid
-from nif_cl.mesh import load_mesh
+from nif_cl.geometry import deform
+from nif_cl.geometry.grid import DeformedGrid
+from nif_cl.geometry.mesh import load_mesh
 from nif_cl.reference import traverse as rt
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import voxelize
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import voxelize
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""Query windows (nif_cl.windows): inputs, padding, and the exact reconstruction of the hit
+"""Query windows (nif_cl.rt.windows): inputs, padding, and the exact reconstruction of the hit
 from a predicted distance in both distance spaces, on hand-built segments and against the
 device ground truth."""
 from types import SimpleNamespace
@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl import deform
-from nif_cl.ground_truth import GroundTruth
-from nif_cl.mesh import load_mesh
-from nif_cl.traverse import Traverser
-from nif_cl.voxelize import voxelize
-from nif_cl.windows import (Windows, deformed_normals, enumerate_windows,
+from nif_cl.geometry import deform
+from nif_cl.rt.ground_truth import GroundTruth
+from nif_cl.geometry.mesh import load_mesh
+from nif_cl.rt.traverse import Traverser
+from nif_cl.geometry.voxelize import voxelize
+from nif_cl.rt.windows import (Windows, deformed_normals, enumerate_windows,
                             rest_to_deformed_normal, window_counts)
 
 # Hand-built segments are float64 throughout; the reconstruction is a handful of float64
@@ -158,7 +158,7 @@ def test_rest_normal_to_deformed_matches_jacobian_solve():
     p = (occ[vox] + uvw) / R
     n = rng.normal(size=(200, 3))
     got = rest_to_deformed_normal(n, vox, p, C, occ, R)
-    from nif_cl.grid import trilinear_weight_grads
+    from nif_cl.geometry.grid import trilinear_weight_grads
     J = np.einsum("ncd,nca->nda", C[vox], trilinear_weight_grads(uvw)) * R
     want = np.linalg.solve(np.swapaxes(J, 1, 2), n[..., None])[..., 0]
     want /= np.linalg.norm(want, axis=1, keepdims=True)

@@ -58,7 +58,7 @@ def load(name: str, **kwargs):
     also accepted and goes to ``load_mesh``. Extra keyword arguments go to
     ``load_mesh`` (file scenes; e.g. ``weld``); ``"default"`` takes none.
     """
-    from ..mesh import load_mesh
+    from ..geometry.mesh import load_mesh
 
     if name in _PROCEDURAL:
         return make_default_scene(**kwargs)
@@ -151,7 +151,7 @@ def make_default_scene():
     """
     import trimesh
 
-    from ..mesh import load_mesh
+    from ..geometry.mesh import load_mesh
 
     scene = trimesh.Scene()
 

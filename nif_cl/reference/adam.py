@@ -1,6 +1,6 @@
 """Float64 NumPy twin of ``cl/adam.cl`` and of the host-side learning-rate schedule.
 
-Written from the formulas in :mod:`nif_cl.optim`'s docstring, independently of that module,
+Written from the formulas in :mod:`nif_cl.nn.optim`'s docstring, independently of that module,
 so the tests cross-check both.
 """
 from __future__ import annotations

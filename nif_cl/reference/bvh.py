@@ -13,7 +13,7 @@ The hierarchy here is built *top-down* (recursive radix split of the sorted augm
 number the nodes the Karras way (the internal node of a range is indexed by the range end
 that it shares with its parent's split), so their outputs must be identical.
 
-Tree arrays (the ``bvh_arrays`` dict, also returned by ``nif_cl.bvh.Bvh.to_host``)::
+Tree arrays (the ``bvh_arrays`` dict, also returned by ``nif_cl.rt.bvh.Bvh.to_host``)::
 
     num_prims     N
     codes         (N,)  uint32  Morton code of each primitive (primitive order)

@@ -1,6 +1,6 @@
 """Float64 NumPy twin of ``cl/encoding.cl`` (ψ = φ∘γ forward and backward).
 
-The convention is the one in :mod:`nif_cl.encoding`.  Arithmetic is float64 except for the
+The convention is the one in :mod:`nif_cl.nn.encoding`.  Arithmetic is float64 except for the
 cell choice: the coordinate is rounded to float32, clamped to ``[0,1]``, multiplied by the
 resolution as ONE float32 product, and floored, exactly as the kernel does — so, given the
 same float32 coordinate, the twin picks the same cell, vertices and table entries as the

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..grid import trilinear_weight_grads
+from ..geometry.grid import trilinear_weight_grads
 
 __all__ = ["chord_triangles", "ground_truth_reference", "GT_FIELDS", "CHORD_SLACK"]
 

@@ -18,7 +18,7 @@ Choices made here where the paper and DESIGN are silent:
   W z_C)/det`` with ``z = S_z * (vertex - origin)[kz]``; barycentrics ``(U, V, W)/det`` are
   the weights of vertices 0, 1, 2.  A hit needs ``tmin ≤ t ≤ tmax`` (closed interval).
   Rays parallel to the triangle's plane (``det == 0``) miss it.
-* **Entry or exit.**  For an outward-oriented triangle (as :mod:`nif_cl.grid` builds them)
+* **Entry or exit.**  For an outward-oriented triangle (as :mod:`nif_cl.geometry.grid` builds them)
   the ray *enters* when ``d · n < 0`` with ``n = (v1-v0)×(v2-v0)``, and *exits* when
   ``d · n > 0``.  The sign is read from ``det`` of the same watertight test (``det > 0``
   exactly when ``d · n < 0``: the shear keeps the winding), so the hit test and the
@@ -36,7 +36,7 @@ Choices made here where the paper and DESIGN are silent:
   that opens at ``tmin`` without a hit there (the ray starts inside) has entry triangle −1
   and ``t0 = tmin``; one that closes at a finite ``tmax`` without a hit has exit −1 and
   ``t1 = tmax``; their rest points invert the voxel's trilinear map
-  (:meth:`~nif_cl.grid.DeformedGrid.rest_point`).  So grazing touches through an edge or
+  (:meth:`~nif_cl.geometry.grid.DeformedGrid.rest_point`).  So grazing touches through an edge or
   vertex (entry and exit at the same breakpoint) yield no segment, and segments shorter
   than ``min_length`` (default ``1e-12``) are dropped.  A voxel may yield several
   segments if the ray leaves and re-enters a non-convex hexahedron.  All segments are
@@ -209,7 +209,7 @@ def _pick(group, entering, want_entry):
 def brute_force_segments(grid, o, d, tmin=0.0, tmax=np.inf, *, min_length=1e-12,
                          t_merge=1e-12, inverted="raise") -> Segments:
     """Segments of ONE ray ``o + t d`` (``d`` normalized here) through the occupied voxels
-    of ``grid`` (a :class:`~nif_cl.grid.DeformedGrid`), by brute force over every voxel's 12
+    of ``grid`` (a :class:`~nif_cl.geometry.grid.DeformedGrid`), by brute force over every voxel's 12
     face triangles (see the module docstring for the rules)."""
     o = np.asarray(o, dtype=np.float64).reshape(3)
     d = normalize_directions(np.asarray(d, dtype=np.float64).reshape(1, 3))[0]

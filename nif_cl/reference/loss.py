@@ -1,5 +1,5 @@
 """Float64 NumPy twin of the multi-task loss inside ``cl/mlp.cl`` (see
-:mod:`nif_cl.loss` for the definitions, targets layout and the choices made).
+:mod:`nif_cl.nn.loss` for the definitions, targets layout and the choices made).
 
 Per sample ``s`` (weight ``w_s``, 1 without weights), with ``z`` the raw head outputs:
 

@@ -2,7 +2,7 @@
 fused training step (forward, multi-task loss, manual backprop).
 
 Parameter layout of the MLP block (offsets in floats from the block's start; the same
-layout as the kernel, see :class:`nif_cl.network.NetworkConfig`):
+layout as the kernel, see :class:`nif_cl.nn.network.NetworkConfig`):
 
 * layer 0 weights ``(n_in, W)`` row-major (``z0 = x @ W0``),
 * hidden layers ``l = 1..H-1``: ``(W, W)`` row-major (``z_l = h_l @ W_l``),

@@ -1,12 +1,12 @@
-"""Float64 twin of ``cl/query.cl`` (the query engine, :class:`nif_cl.query.QueryEngine`):
+"""Float64 twin of ``cl/query.cl`` (the query engine, :class:`nif_cl.model.query.QueryEngine`):
 the host-window query path.
 
-The rays are traversed into segment slots (:meth:`nif_cl.traverse.Traverser.traverse`, whose
+The rays are traversed into segment slots (:meth:`nif_cl.rt.traverse.Traverser.traverse`, whose
 own twin is :mod:`nif_cl.reference.traverse`), grouped into windows of ``K`` segments
-(:meth:`nif_cl.windows.Windows.from_segments`: the twin of ``query_advance``), the network
+(:meth:`nif_cl.rt.windows.Windows.from_segments`: the twin of ``query_advance``), the network
 is asked window step by window step through its host API (``field.infer``), and a window
-with ``p(hit) > 0.5`` decides its ray: :meth:`~nif_cl.windows.Windows.reconstruct` and
-:func:`~nif_cl.windows.deformed_normals` in float64 (the twin of ``query_decide``), kept when
+with ``p(hit) > 0.5`` decides its ray: :meth:`~nif_cl.rt.windows.Windows.reconstruct` and
+:func:`~nif_cl.rt.windows.deformed_normals` in float64 (the twin of ``query_decide``), kept when
 ``tmin < t < tmax``.  Rays whose segments run out of slots are resumed; decided rays get an
 empty interval.  This is the path ``Model.trace`` took before the engine, without its
 overlap of host and device work.
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..windows import Windows, deformed_normals
+from ..rt.windows import Windows, deformed_normals
 
 __all__ = ["query_windows"]
 
@@ -24,7 +24,7 @@ def query_windows(traverser, field, K, distance_space, normal_space, origins, di
                   tmin, tmax, shade=True):
     """Closest hits (``shade``: with normal, albedo, material) of unit-direction rays in the
     traverser's one pose, by the host-window path (module docstring).  Returns the arrays of
-    :meth:`nif_cl.query.QueryEngine.run` plus ``guard (n,) bool`` (rays the traversal's step
+    :meth:`nif_cl.model.query.QueryEngine.run` plus ``guard (n,) bool`` (rays the traversal's step
     guard stopped in some pass)."""
     o = np.asarray(origins, dtype=np.float64)
     d = np.asarray(directions, dtype=np.float64)

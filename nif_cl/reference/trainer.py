@@ -1,4 +1,4 @@
-"""Float64 NumPy twin of one :class:`nif_cl.field.NeuralField` training step: ψ forward,
+"""Float64 NumPy twin of one :class:`nif_cl.nn.field.NeuralField` training step: ψ forward,
 flags, MLP forward + multi-task loss + backward, ψ backward, guarded Adam — composed from
 the component twins (:mod:`.encoding`, :mod:`.mlp`, :mod:`.loss`, :mod:`.adam`).
 
@@ -6,7 +6,7 @@ The flat parameter layout is rebuilt here from the configs (block sizes from the
 the same ``ParameterLayout`` rules: blocks ``"encoding"``, ``"mlp"``, ``"loss"`` in that
 order, 16-float alignment), so a test can cross-check it against the device model's.
 
-Conventions shared with the device trainer (see :mod:`nif_cl.field`):
+Conventions shared with the device trainer (see :mod:`nif_cl.nn.field`):
 
 * invalid point slots are zeroed before anything else (their features are 0 and they get no
   gradient); flags default to all ones and fill the ``n_flags`` columns after the encoding;
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..params import ParameterLayout
+from ..nn.params import ParameterLayout
 from . import adam as ref_adam
 from . import encoding as ref_enc
 from . import mlp as ref_mlp

@@ -1,7 +1,7 @@
 """Float64 NumPy twin of ``cl/traverse.cl``: exit-face traversal of deformed voxels.
 
 The algorithm (DESIGN §6) and every rule the kernel follows are stated here once; the kernel
-(:mod:`nif_cl.traverse`) implements the same rules in float32.
+(:mod:`nif_cl.rt.traverse`) implements the same rules in float32.
 
 Geometry
 --------
@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..grid import FACE_QUADS
+from ..geometry.grid import FACE_QUADS
 
 __all__ = ["EPS_REL", "NEWTON_ITERS", "STATUS_OVERFLOW", "STATUS_GUARD", "STATUS_NO_EXIT",
            "STATUS_STACK", "LOCAL_TRIS", "TWIN_TRI", "CORNER_OFFSETS", "default_max_steps",
@@ -391,7 +391,7 @@ def candidate_pairs(lowers, uppers, o, d, t_lo, t_hi, skip=None, cells=None):
 
 @dataclass
 class RefSegments:
-    """Traversal result, the same fields as :class:`nif_cl.traverse.Segments` (float64).
+    """Traversal result, the same fields as :class:`nif_cl.rt.traverse.Segments` (float64).
 
     ``count (n,)``, ``status (n,)`` (bits :data:`STATUS_OVERFLOW`, :data:`STATUS_GUARD`,
     :data:`STATUS_NO_EXIT`), ``voxel (n,S)`` (−1 past ``count``), ``t0, t1 (n,S)``,

@@ -1,5 +1,5 @@
 """Float64 reference of the query normals: :func:`rest_to_deformed_normal` in the plain
-``einsum`` / ``np.cross`` form, against which :func:`nif_cl.windows.rest_to_deformed_normal`
+``einsum`` / ``np.cross`` form, against which :func:`nif_cl.rt.windows.rest_to_deformed_normal`
 (and through it the query engine's ``J^{-T}`` in ``cl/query.cl``) is checked bit for bit.
 """
 from __future__ import annotations
@@ -9,10 +9,10 @@ import numpy as np
 
 def rest_to_deformed_normal(n_rest, voxel, rest_point, voxel_corners, occupied, resolution):
     """``normalize(J^{-T} n_rest)`` written plainly (``einsum`` over the trilinear weight
-    gradients, ``np.cross``): the formula :func:`nif_cl.windows.rest_to_deformed_normal`
+    gradients, ``np.cross``): the formula :func:`nif_cl.rt.windows.rest_to_deformed_normal`
     evaluates faster, with the same products in the same order.  Arguments as there
     (``voxel (m,)`` into ``voxel_corners (N,8,3)``)."""
-    from ..grid import trilinear_weight_grads
+    from ..geometry.grid import trilinear_weight_grads
 
     C8 = np.asarray(voxel_corners, dtype=np.float64)[np.asarray(voxel, dtype=np.int64)]
     n = np.asarray(n_rest, dtype=np.float64).reshape(-1, 3)

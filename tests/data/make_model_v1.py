@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 import nif_cl
-from nif_cl import data, deform
+from nif_cl import data
+from nif_cl.geometry import deform
 
 HERE = Path(__file__).resolve().parent
 

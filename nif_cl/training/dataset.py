@@ -4,7 +4,7 @@ segments → linearized ground truth (DESIGN §8–9), generated on the device i
 :class:`SampleGenerator` turns poses ``thetas (B, P)`` and a ray count into
 :class:`Samples`, the network's training rows: ``points (N, 2K, 3)`` rest points of a
 window, ``valid (N, 2K)`` point validity, ``flags (N, K)`` segment flags, ``targets (N, 8)``
-(:mod:`nif_cl.loss` layout) and ``labels (N,)``.
+(:mod:`nif_cl.nn.loss` layout) and ``labels (N,)``.
 
 Rays (deformed space, one pose each, drawn uniformly among the ``B`` poses), three kinds
 mixed by :class:`DatasetConfig` (``outside_fraction``, ``secondary_fraction``,
@@ -31,7 +31,7 @@ or all of them on a ray that hits nothing; rays that meet no occupied voxel are 
 queried.  The generated set is exactly that: every such window of every ray, once, so
 window ``w`` appears in the proportion a (correct) inference meets it.  Targets: windows
 before ``w_hit`` are misses (their segments hold no hit: the ray's first hit is later), the
-hit window's targets are the :class:`~nif_cl.ground_truth.GroundTruth` of that window
+hit window's targets are the :class:`~nif_cl.rt.ground_truth.GroundTruth` of that window
 (computed on the device with a per-ray window start, so ``k``, ``D`` and ``D_rest`` are
 relative to the window).
 
@@ -59,9 +59,9 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from .ground_truth import GroundTruth
-from .traverse import Traverser
-from .windows import DISTANCE_SPACES, NORMAL_SPACES, Windows, enumerate_windows
+from ..rt.ground_truth import GroundTruth
+from ..rt.traverse import Traverser
+from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES, Windows, enumerate_windows
 
 __all__ = ["DatasetConfig", "SampleGenerator", "Samples", "MemoryBudgetError",
            "RAY_KINDS", "kind_counts", "sample_rays", "deformed_bounds", "sample_poses",
@@ -334,7 +334,7 @@ class SampleGenerator:
     ``distance_space``, ``normal_space``); or give them as keywords:
     ``SampleGenerator(voxels=…, mesh=…, deformation=…, K=1, distance_space="rest",
     normal_space="rest", config=…)``.  ``allow_inverted``: poses with inverted voxels are
-    rejected (:class:`~nif_cl.grid.InvertedVoxelsError`) unless True (then those voxels are
+    rejected (:class:`~nif_cl.geometry.grid.InvertedVoxelsError`) unless True (then those voxels are
     empty, as the Traverser does)."""
 
     def __init__(self, model=None, config: DatasetConfig | None = None, queue=None, *,
@@ -524,7 +524,7 @@ def sample_poses(deformation, n, rng, traverser=None, max_redraws=1000):
     """``(n, P)`` poses drawn uniformly from the family's box, redrawing any pose with
     inverted voxels (trilinear corner determinant <= 0) on ``traverser``'s grid when one is
     given.  Returns ``(poses, n_redrawn)``."""
-    from .traverse import corner_dets
+    from ..rt.traverse import corner_dets
 
     out = []
     redrawn = 0

@@ -36,7 +36,7 @@
     gradient.
 
 Backward receives ``d_inputs (N, n_in_stride)`` (dLoss/d input matrix) and ADDS the table
-gradients into the flat ``grads`` buffer at the encoding's offset (see :mod:`nif_cl.params`).
+gradients into the flat ``grads`` buffer at the encoding's offset (see :mod:`nif_cl.nn.params`).
 No gradient flows to the points (they are data, not parameters).
 
 Gradient modes (``grad_mode``), because PoCL has no float atomics:
@@ -71,7 +71,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from . import runtime
+from .. import runtime
 from .params import as_buffer
 
 __all__ = [

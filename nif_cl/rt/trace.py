@@ -1,5 +1,5 @@
 """Exact reference tracer: a triangle mesh traced on the device with the watertight
-ray/triangle test (Woop, Benthin, Wald 2013) over the LBVH of :mod:`nif_cl.bvh`, and
+ray/triangle test (Woop, Benthin, Wald 2013) over the LBVH of :mod:`nif_cl.rt.bvh`, and
 :func:`trace_reference`, the "true" answer for a deformed pose (forward-deformed vertices,
 traced exactly; DESIGN.md §8).
 
@@ -47,8 +47,8 @@ Choices made where the paper and DESIGN.md are silent:
   :attr:`TriangleTracer.last_timings` splits the last call into host preparation, device
   time and read-back.
 - A traversal-stack overflow (impossible with the default stack of 64 and trees built by
-  :mod:`nif_cl.bvh`, possible with a smaller ``stack_size``) raises
-  :class:`nif_cl.bvh.BvhStackOverflowError` rather than returning a possibly wrong answer.
+  :mod:`nif_cl.rt.bvh`, possible with a smaller ``stack_size``) raises
+  :class:`nif_cl.rt.bvh.BvhStackOverflowError` rather than returning a possibly wrong answer.
 
 Measured (``bench/bench_tracer.py``; PoCL 3.0 CPU, 2 cores, shared machine, load ~1.6):
 bunny 56 172 triangles, 1 M random rays (61 % hit): build 12.8 ms (8.1 ms rebuild), refit
@@ -68,7 +68,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyopencl.array as cla
 
-from . import runtime
+from .. import runtime
 from .bvh import Bvh, BvhStackOverflowError, check_interval, prepare_rays, _Launcher
 
 __all__ = ["TriangleTracer", "TraceResult", "trace_reference", "clear_tracer_cache",
@@ -149,7 +149,7 @@ class TriangleTracer:
     """Closest-hit / any-hit ray queries against a triangle mesh on the OpenCL device.
 
     ``vertices (V,3)``, ``faces (F,3)`` integer.  ``sort`` and ``stack_size`` are passed to
-    :class:`nif_cl.bvh.Bvh`.  ``F = 0`` is allowed (every ray misses).  Meshes outside the
+    :class:`nif_cl.rt.bvh.Bvh`.  ``F = 0`` is allowed (every ray misses).  Meshes outside the
     safe coordinate range are traced in a normalized frame (:attr:`frame`; module
     docstring, "Scale"); ``max |coord| > 1e30`` or ``0 < extent < 1e-30`` raise
     ``ValueError``.

@@ -2,7 +2,7 @@
 
 ``autosize(mesh, deformation, target_normal_deg=..., target_distance_voxels=...)`` searches
 for the smallest configuration whose held-out accuracy *against the exact deformed mesh*
-(:func:`nif_cl.evaluate.evaluate`, ``vs_exact``) meets the targets, by a guided search from
+(:func:`nif_cl.evaluation.evaluate.evaluate`, ``vs_exact``) meets the targets, by a guided search from
 small to large:
 
 1. Train and evaluate the start configuration (:data:`DEFAULT_START`: R=16, L=1, N0=16,
@@ -69,7 +69,7 @@ Rays/s are measured through :meth:`Model.trace` on the held-out evaluation rays
 paper's default configuration (R=32, L=2, N0=64, Fdim=3, F=3, W=64, H=3, T=2^16) is trained
 with the same training settings and evaluated on the same poses, and reported beside.
 
-Command line: ``python -m nif_cl.autosize --mesh bunny --deformation twist
+Command line: ``python -m nif_cl.training.autosize --mesh bunny --deformation twist
 --target-normal-deg 20 --target-distance-voxels 0.5 [--json out.json]``; also
 ``nif-cl train --target-normal-deg X --target-distance-voxels Y``.
 """
@@ -84,7 +84,7 @@ from dataclasses import dataclass, field as dc_field
 import numpy as np
 
 from .dataset import DatasetConfig
-from .encoding import EncodingConfig
+from ..nn.encoding import EncodingConfig
 
 __all__ = ["autosize", "AutosizeResult", "Knobs", "LADDERS", "DEFAULT_START", "PAPER_DEFAULT",
            "touched_vertices", "table_size_rule", "sized_encoding", "knobs_to_config",
@@ -201,7 +201,7 @@ def touched_vertices(occupancy, level_resolution, n_frequencies=0, freq_scale=ma
     """How many grid vertices of one hash-grid level (resolution ``level_resolution``) the
     encoding can touch for points inside the occupied voxels (module docstring).
 
-    ``occupancy``: an ``(R, R, R)`` bool array or a :class:`~nif_cl.voxelize.VoxelGrid`."""
+    ``occupancy``: an ``(R, R, R)`` bool array or a :class:`~nif_cl.geometry.voxelize.VoxelGrid`."""
     occ = np.asarray(getattr(occupancy, "occupancy", occupancy), bool)
     if occ.ndim != 3 or len(set(occ.shape)) != 1:
         raise ValueError(f"occupancy must be an (R, R, R) array, got shape {occ.shape}")
@@ -275,8 +275,8 @@ def sized_encoding(occupancy, encoding: EncodingConfig, **kw) -> EncodingConfig:
 def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0):
     """The :class:`~nif_cl.model.ModelConfig` (``proposed`` preset) of ``knobs``; a sized
     table needs the ``voxels`` at ``knobs.resolution``."""
-    from .field import FieldConfig
-    from .model import preset
+    from ..nn.field import FieldConfig
+    from ..model.model import preset
 
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
@@ -295,7 +295,7 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0):
 def config_nbytes(config, n_materials=1) -> int:
     """:attr:`Model.nbytes` of a model of ``config`` without building it: float32 hash
     tables + MLP + the 5 loss ``s_i``, plus the occupancy bits."""
-    from .reference import mlp as _ref_mlp
+    from ..reference import mlp as _ref_mlp
 
     f = config.resolved_field(n_materials)
     n = f.encoding.n_params + _ref_mlp.layout(f.resolved_network()).n_params + 5
@@ -307,7 +307,7 @@ def default_train_config(steps=600, batch_size=4096, seed=0):
     same budget, it does not train them to convergence).  600 steps of batch 4096 by
     default: the paper default on the bunny at R=32 only starts to predict hits after ~300
     (held-out hit accuracy 0.53 = all-miss at step 200, 0.64 at 300, 0.87 at 400)."""
-    from .train import TrainConfig
+    from .trainer import TrainConfig
 
     return TrainConfig(steps=steps, batch_size=batch_size, seed=seed, validate_every=0,
                        n_val_poses=0, progress=False,
@@ -425,7 +425,7 @@ class _Scene:
         self.reference_resolution = int(reference_resolution)
 
     def at(self, R):
-        from .voxelize import voxelize
+        from ..geometry.voxelize import voxelize
 
         if R not in self._cache:
             rest, tf = self.mesh.normalized(int(R))
@@ -451,27 +451,27 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
              progress=None, min_gain=0.1) -> AutosizeResult:
     """Smallest configuration meeting the targets on held-out poses (module docstring).
 
-    ``mesh``: a :class:`~nif_cl.mesh.Mesh` in its own units; ``deformation``: a family.
+    ``mesh``: a :class:`~nif_cl.geometry.mesh.Mesh` in its own units; ``deformation``: a family.
     Targets: ``target_normal_deg`` (mean normal error, degrees), ``target_distance_voxels``
     (mean distance error in voxels of ``reference_resolution``), ``target_hit_accuracy``
     (None: not a target), all against the exact deformed mesh.  Budget: ``max_trials``
     trainings, ``max_seconds`` wall seconds (checked before each training), ``max_bytes``
     (larger candidates are not tried).  ``train_config``: a
-    :class:`~nif_cl.train.TrainConfig` for every trial (default
+    :class:`~nif_cl.training.trainer.TrainConfig` for every trial (default
     :func:`default_train_config`).  ``components``: which of :data:`COMPONENTS` may grow.
     ``progress``: a callable taking a line of text (e.g. ``print``), or None.
     """
-    from . import runtime
-    from .evaluate import evaluate
-    from .mesh import Mesh
-    from .model import Model
-    from .train import TrainConfig, train
+    from .. import runtime
+    from ..evaluation.evaluate import evaluate
+    from ..geometry.mesh import Mesh
+    from ..model.model import Model
+    from .trainer import TrainConfig, train
 
     t_start = time.perf_counter()
     if not isinstance(mesh, Mesh):
-        raise TypeError(f"mesh must be a nif_cl.mesh.Mesh, got {type(mesh).__name__}")
+        raise TypeError(f"mesh must be a nif_cl.Mesh, got {type(mesh).__name__}")
     if not hasattr(deformation, "forward") or not hasattr(deformation, "parameters"):
-        raise TypeError("deformation must be a nif_cl.deform.Deformation")
+        raise TypeError("deformation must be a nif_cl.Deformation")
     tn = _check_target("target_normal_deg", target_normal_deg, 0.0, 180.0)
     td = _check_target("target_distance_voxels", target_distance_voxels)
     th = _check_target("target_hit_accuracy", target_hit_accuracy, 0.0, 1.0, allow_none=True)
@@ -668,10 +668,11 @@ def main(argv=None) -> int:
     import argparse
     from pathlib import Path
 
-    from . import data, deform
-    from .evaluate import write_json
+    from .. import data
+    from ..geometry import deform
+    from ..evaluation.evaluate import write_json
 
-    ap = argparse.ArgumentParser(prog="python -m nif_cl.autosize",
+    ap = argparse.ArgumentParser(prog="python -m nif_cl.training.autosize",
                                  description="smallest model meeting accuracy targets")
     ap.add_argument("--mesh", default="bunny", help="bundled scene name or mesh file")
     ap.add_argument("--deformation", default="twist", help="deformation family name")

@@ -3,7 +3,7 @@ checkpoints and a divergence guard (issue 5 "Trainer").
 
 :func:`train` runs ``TrainConfig.steps`` steps of batch ``batch_size`` on ``model.field``:
 
-* **Data.**  A pool of samples (:class:`nif_cl.dataset.SampleGenerator`) of
+* **Data.**  A pool of samples (:class:`nif_cl.training.dataset.SampleGenerator`) of
   ``dataset.rays_per_chunk`` rays over ``dataset.poses_per_chunk`` poses, drawn fresh every
   ``dataset.refresh_every`` steps (0: one fixed pool).  Poses come uniformly from the
   family's box, redrawn when they invert voxels; ``ModelConfig.static_pose`` trains on the
@@ -14,13 +14,13 @@ checkpoints and a divergence guard (issue 5 "Trainer").
   another stream, so they are never training poses.  The network's initial weights are
   the model's ``seed``.  Same seeds, same device → the same parameters bit for bit
   (the field's kernels are deterministic on CPU devices: ``NeuralField.deterministic``).
-* **Learning rate**: the field's :class:`~nif_cl.optim.OptimizerConfig` schedule (set
+* **Learning rate**: the field's :class:`~nif_cl.nn.optim.OptimizerConfig` schedule (set
   ``model.config.field.optimizer``); ``TrainConfig.learning_rate`` (optional) replaces its
   base rate for this run.
 * **Validation** every ``validate_every`` steps and at the end, on ``n_val_poses`` held-out
   poses with ``val_rays`` rays each (the dataset's ray mix), fixed for the run:
-  :func:`nif_cl.metrics.compare` of ``model.trace`` against the linearized ground truth of
-  the whole ray (DESIGN §8), per pose and as the mean (:func:`nif_cl.metrics.mean_over_poses`),
+  :func:`nif_cl.evaluation.metrics.compare` of ``model.trace`` against the linearized ground truth of
+  the whole ray (DESIGN §8), per pose and as the mean (:func:`nif_cl.evaluation.metrics.mean_over_poses`),
   plus ``all_miss_hit_accuracy``: the hit accuracy of a network that always says "miss" on
   the same rays.
 * **Checkpoints**: with ``checkpoint`` a path, the model file (:meth:`Model.save`, atomic)
@@ -51,12 +51,13 @@ from dataclasses import dataclass, field as dc_field
 
 import numpy as np
 
-from . import metrics, runtime
+from ..evaluation import metrics
+from .. import runtime
 from .dataset import (DatasetConfig, SampleGenerator, deformed_bounds, kind_counts,
                       linearized_first_hit, sample_poses, sample_rays)
-from .ground_truth import GroundTruth
-from .loss import TASKS, Loss, check_targets
-from .traverse import Traverser
+from ..rt.ground_truth import GroundTruth
+from ..nn.loss import TASKS, Loss, check_targets
+from ..rt.traverse import Traverser
 
 __all__ = ["TrainConfig", "TrainReport", "train", "TrainingDivergedError",
            "VALIDATION_STREAM", "validate"]
@@ -128,7 +129,7 @@ class TrainConfig:
             v = getattr(self, name)
             if v > hi:
                 raise ValueError(f"TrainConfig.{name} = {v} is too large: at most {hi} "
-                                 f"(nif_cl.train.MAX_SIZES; {_SIZE_REASONS[name]})")
+                                 f"(nif_cl.training.trainer.MAX_SIZES; {_SIZE_REASONS[name]})")
         if not isinstance(self.dataset, DatasetConfig):
             raise ValueError("TrainConfig.dataset must be a DatasetConfig")
         f = self.divergence_lr_factor
@@ -460,3 +461,15 @@ def _write_checkpoint(model, cfg, report, step):
     model.training = _training_info(cfg, report)
     model.training["checkpoint_step"] = int(step)
     model.save(cfg.checkpoint)
+
+
+class _CallableModule(__import__("types").ModuleType):
+    """The old module path ``nif_cl.train`` (nif_cl._compat) is also the public function
+    :func:`nif_cl.train`; importing the old path binds ``nif_cl.train`` to this module, so
+    calling the module calls :func:`train`."""
+
+    def __call__(self, *args, **kwargs):
+        return train(*args, **kwargs)
+
+
+__import__("sys").modules[__name__].__class__ = _CallableModule

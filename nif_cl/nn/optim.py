@@ -1,7 +1,7 @@
 """Adam on the device over the model's one flat parameter buffer (DESIGN §11).
 
 One kernel updates every block of the flat ``params`` buffer (MLP weights, hash tables, loss
-log-variances; see :mod:`nif_cl.params`).  Choices (tiny-cuda-nn defaults where it has one):
+log-variances; see :mod:`nif_cl.nn.params`).  Choices (tiny-cuda-nn defaults where it has one):
 
 * Adam with bias correction: ``m ← β1·m + (1−β1)·g``, ``v ← β2·v + (1−β2)·g²``,
   ``p ← p − lr·wd·p − lr·m̂/(√v̂ + ε)`` with ``m̂ = m/(1−β1^t)``, ``v̂ = v/(1−β2^t)``;
@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from . import runtime
+from .. import runtime
 from .params import ParameterLayout, ParameterStore, as_buffer
 
 __all__ = ["OptimizerConfig", "Adam", "SCHEDULES"]
@@ -164,9 +164,9 @@ class OptimizerConfig:
 class Adam:
     """Adam over one flat parameter buffer (module docstring).
 
-    ``Adam(config, store)`` with a :class:`~nif_cl.params.ParameterStore` (then
+    ``Adam(config, store)`` with a :class:`~nif_cl.nn.params.ParameterStore` (then
     :meth:`step` and :meth:`zero_grad` use its buffers by default), or
-    ``Adam(config, layout, queue)`` with a :class:`~nif_cl.params.ParameterLayout` and
+    ``Adam(config, layout, queue)`` with a :class:`~nif_cl.nn.params.ParameterLayout` and
     buffers passed to each call.
     """
 

@@ -2,7 +2,7 @@
 
 ``render(model, camera, theta)`` asks the neural model (anything with
 ``trace(origins, directions, theta) -> dict``); ``render_reference(mesh, deformation, theta,
-camera)`` asks the exact deformed mesh (:func:`nif_cl.trace.trace_reference`). Both return
+camera)`` asks the exact deformed mesh (:func:`nif_cl.rt.trace.trace_reference`). Both return
 an :class:`Image` of per-pixel results: ``hit (H,W) bool``, ``t (H,W)`` (inf on a miss),
 ``normal (H,W,3)``, ``albedo (H,W,3)``, ``material (H,W)`` (−1 on a miss).
 
@@ -110,7 +110,7 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS, 
 
 def render_reference(mesh, deformation, theta, camera: Camera, queue=None) -> Image:
     """Render the exact deformed mesh (forward-deformed vertices, watertight tracer)."""
-    from .trace import trace_reference
+    from ..rt.trace import trace_reference
 
     o, d = camera.rays()
     r = trace_reference(mesh, deformation, theta, o, d, queue=queue)

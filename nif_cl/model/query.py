@@ -7,14 +7,14 @@ A wavefront loop over the rays still undecided (``cl/query.cl``; float64 twin
 traversal state and output; then, while rays are active, one iteration is
 
 1. ``query_advance``: each active ray's traversal continues (the exit-face rules of
-   ``cl/hexahedron.h``, bit for bit the segments of :meth:`nif_cl.traverse.Traverser.traverse`)
+   ``cl/hexahedron.h``, bit for bit the segments of :meth:`nif_cl.rt.traverse.Traverser.traverse`)
    by up to ``K`` segments, its next window, written straight as the encoder's inputs;
 2. the field's encoding + fused MLP inference on those rows
-   (:meth:`nif_cl.field.NeuralField.enqueue_infer_into`, the training kernels' twins);
+   (:meth:`nif_cl.nn.field.NeuralField.enqueue_infer_into`, the training kernels' twins);
 3. ``query_decide``: a window with ``p(hit) > 0.5`` decides its ray — the hit's ``t`` rebuilt
-   from the predicted distance (:meth:`nif_cl.windows.Windows.reconstruct`'s rules, both
+   from the predicted distance (:meth:`nif_cl.rt.windows.Windows.reconstruct`'s rules, both
    distance spaces), kept when ``tmin < t < tmax``, and for :meth:`trace` its deformed normal
-   (``J^{-T}`` of the rest normal, :func:`nif_cl.windows.rest_to_deformed_normal`), albedo and
+   (``J^{-T}`` of the rest normal, :func:`nif_cl.rt.windows.rest_to_deformed_normal`), albedo and
    material; an undecided ray whose traversal goes on is appended to the next active list
    (a device counter).
 
@@ -47,10 +47,10 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from . import runtime
-from .bvh import prepare_rays
-from .traverse import STATUS_GUARD, STATUS_STACK
-from .windows import DISTANCE_SPACES, NORMAL_SPACES
+from .. import runtime
+from ..rt.bvh import prepare_rays
+from ..rt.traverse import STATUS_GUARD, STATUS_STACK
+from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
 __all__ = ["QueryEngine"]
 
@@ -60,9 +60,9 @@ class QueryEngine:
 
     ``QueryEngine(traverser, field, K, distance_space="rest", normal_space="rest",
     chunk=None, local_size=64, force_float=False)``: ``traverser`` a
-    :class:`~nif_cl.traverse.Traverser` with ONE pose set (its corners, BVH and topology are
+    :class:`~nif_cl.rt.traverse.Traverser` with ONE pose set (its corners, BVH and topology are
     read at each :meth:`run`, so a new pose needs nothing here); ``field`` a
-    :class:`~nif_cl.field.NeuralField` on the traverser's queue (or any object with
+    :class:`~nif_cl.nn.field.NeuralField` on the traverser's queue (or any object with
     ``infer(points, point_valid, flags)``: then each iteration's inputs go to the host and its
     outputs come back, for test oracles); ``K`` segments per window; ``chunk`` rays per
     wavefront (the pool's size; default :meth:`default_chunk`: as many as fit

@@ -1,11 +1,11 @@
 """Query windows: traversal segments → network inputs, and predicted distances → hits
-(DESIGN §9).  Shared by training (:mod:`nif_cl.dataset`) and inference
-(:mod:`nif_cl.model`), so both see exactly the same windows.
+(DESIGN §9).  Shared by training (:mod:`nif_cl.training.dataset`) and inference
+(:mod:`nif_cl.model.model`), so both see exactly the same windows.
 
-A ray's segments ``0, 1, 2, …`` (from :meth:`nif_cl.traverse.Traverser.traverse`, in ray
+A ray's segments ``0, 1, 2, …`` (from :meth:`nif_cl.rt.traverse.Traverser.traverse`, in ray
 order) are grouped into windows of ``K`` consecutive segments (``segments_per_query``):
 window ``w`` covers segments ``[wK, wK + K)``.  Its network inputs are the ``2K`` rest points
-``r0_0, r1_0, r0_1, r1_1, …`` (:func:`nif_cl.encoding.assemble_window`), a slot past the
+``r0_0, r1_0, r0_1, r1_1, …`` (:func:`nif_cl.nn.encoding.assemble_window`), a slot past the
 ray's last segment is zero with its segment flag 0 (``n_flags = K``).
 
 Reconstruction of the user's hit from a predicted distance ``D`` (:meth:`Windows.reconstruct`):
@@ -38,7 +38,7 @@ normalized; ``"deformed"`` → the prediction, normalized.  A zero vector stays 
 Everything here is vectorized float64 NumPy over the windows (a window's ``K`` is small and
 the work is a few dozen flops a window, far below the traversal's and the network's).
 
-The query engine (:mod:`nif_cl.query`, ``cl/query.cl``) builds the same windows on the device
+The query engine (:mod:`nif_cl.model.query`, ``cl/query.cl``) builds the same windows on the device
 straight from the traversal and repeats :meth:`Windows.reconstruct` and
 :func:`rest_to_deformed_normal` there; this module's float64 code is its reference.
 
@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .encoding import assemble_window
+from ..nn.encoding import assemble_window
 
 __all__ = ["Windows", "Reconstruction", "DISTANCE_SPACES", "NORMAL_SPACES",
            "window_counts", "enumerate_windows", "rest_to_deformed_normal", "deformed_normals"]
@@ -151,7 +151,7 @@ class Windows:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_segments(cls, segments, rays, start, K) -> "Windows":
-        """Windows of ``segments`` (a :class:`nif_cl.traverse.Segments`, or anything with
+        """Windows of ``segments`` (a :class:`nif_cl.rt.traverse.Segments`, or anything with
         host arrays ``count (n,)``, ``voxel, t0, t1 (n,S)``, ``r0, r1 (n,S,3)``): window ``i``
         is ray ``rays[i]``'s slots ``start[i] .. start[i]+K-1``; slots at or past the ray's
         ``count`` (or the capacity ``S``) are empty."""

@@ -1,6 +1,6 @@
 """The multi-task loss with uncertainty weights (DESIGN §12, paper §2.4): config, targets
 layout and host glue.  The loss arithmetic itself runs inside the fused training kernel
-(``cl/mlp.cl``, driven by :meth:`nif_cl.network.Network.train_step`); its float64 twin is
+(``cl/mlp.cl``, driven by :meth:`nif_cl.nn.network.Network.train_step`); its float64 twin is
 :mod:`nif_cl.reference.loss`.
 
 Tasks, in this order everywhere (``TASKS``; the ``s_i`` block, the loss-term buffer):

@@ -1,7 +1,7 @@
 """Exit-face traversal of deformed voxels on the OpenCL device (DESIGN §6).
 
 A :class:`Traverser` holds one voxel grid (the occupied voxels of a
-:class:`~nif_cl.voxelize.VoxelGrid`), one or many poses of it, and for every pose a BVH over
+:class:`~nif_cl.geometry.voxelize.VoxelGrid`), one or many poses of it, and for every pose a BVH over
 the deformed voxels' boxes.  :meth:`Traverser.traverse` walks deformed-space rays
 ``o + t d`` through the occupied deformed voxels, one ray per work-item, and returns their
 :class:`Segments` in ray order: voxel (occupied index), ``t0, t1``, deformed ``x0, x1``,
@@ -39,7 +39,7 @@ Choices made here where the paper and DESIGN are silent:
   used by occupied voxels.  Each ray carries a pose index (``pose_ids``), so rays of many
   poses are traced in one launch.
 * **Inverted voxels** (trilinear Jacobian determinant ≤ 0 at a corner, DESIGN §3): poses
-  with any raise :class:`~nif_cl.grid.InvertedVoxelsError` unless the Traverser was made
+  with any raise :class:`~nif_cl.geometry.grid.InvertedVoxelsError` unless the Traverser was made
   with ``allow_inverted=True``; then the inverted voxels are treated as empty for that pose
   (never traced through silently: :attr:`Traverser.inverted_counts` reports them), the same
   rule as ``brute_force_segments(..., inverted="skip")``.
@@ -66,10 +66,10 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from . import runtime
+from .. import runtime
 from .bvh import Bvh, prepare_rays
-from .grid import InvertedVoxelsError
-from .reference import traverse as ref
+from ..geometry.grid import InvertedVoxelsError
+from ..reference import traverse as ref
 
 __all__ = ["Traverser", "Segments", "STATUS_OVERFLOW", "STATUS_GUARD", "STATUS_STACK"]
 
@@ -133,7 +133,7 @@ class Segments:
     ``state_voxel, state_tri, state_t, state_r``; the rays ``origins, directions (n,3)``
     float32 (unit), ``tmin, tmax, pose_ids (n,)``; ``timing`` (ms).  Device arrays are in
     ``device`` (a dict of ``pyopencl.array.Array``) for kernels that consume the segments
-    (:class:`nif_cl.ground_truth.GroundTruth`)."""
+    (:class:`nif_cl.rt.ground_truth.GroundTruth`)."""
 
     _FIELDS = ("count", "status", "voxel", "t0", "t1", "r0", "r1", "entry_face", "exit_face",
                "n_queries", "n_steps", "state_voxel", "state_tri", "state_t", "state_r")
@@ -343,7 +343,7 @@ class Traverser:
         return self
 
     def set_grids(self, grids):
-        """Poses from :class:`~nif_cl.grid.DeformedGrid` objects of the same voxels (their
+        """Poses from :class:`~nif_cl.geometry.grid.DeformedGrid` objects of the same voxels (their
         float32 corners, bit for bit, and their inverted masks)."""
         if not isinstance(grids, (list, tuple)):
             grids = [grids]

@@ -1,7 +1,7 @@
 """The fused MLP (DESIGN §11): config, parameters, inference and the fused training step.
 
 Kernels: ``cl/mlp.cl``; float64 twin: :mod:`nif_cl.reference.mlp`; the loss it trains
-with: :mod:`nif_cl.loss`.
+with: :mod:`nif_cl.nn.loss`.
 
 Network (``NetworkConfig``): ``n_in -> W -> ... -> W -> n_out`` with ``H`` hidden layers of
 width ``W`` (ReLU), e.g. ``42 -> 64 -> 64 -> 64 -> 12`` is ``n_in=42, width=64,
@@ -44,7 +44,7 @@ parameter lives in ONE flat float32 device buffer ``params`` with a same-sized `
 the MLP owns ``[mlp_offset, mlp_offset + n_params)``, the loss's ``s_i`` their own 5
 floats at ``loss_offset``; kernels get the whole buffers plus offsets (no sub-buffers;
 any offset works, the kernels copy the block into an aligned scratch first).  The training
-step adds into ``grads`` by default (the :mod:`nif_cl.params` contract).  The MLP reads the first ``n_in`` columns of ``inputs (N, in_stride) float32`` (row-major)
+step adds into ``grads`` by default (the :mod:`nif_cl.nn.params` contract).  The MLP reads the first ``n_in`` columns of ``inputs (N, in_stride) float32`` (row-major)
 and the training step writes ``d_inputs (N, d_stride)``'s first ``n_in`` columns
 (dLoss/dinput, for the encoding's backward; other columns are left untouched).
 """
@@ -59,7 +59,7 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from . import runtime
+from .. import runtime
 from .loss import LOSS_OUT_SIZE, N_TARGET_COLUMNS, Loss, LossConfig, ParamBlock
 
 __all__ = ["NetworkConfig", "Network", "InferenceResult", "SUPPORTED_WIDTHS", "default_rows"]
@@ -274,7 +274,7 @@ class Network:
         self.config = config
         self.queue = runtime.get_queue(queue)
         self.device = runtime.device_info(self.queue)
-        from .reference import mlp as _ref
+        from ..reference import mlp as _ref
 
         self.layout = _ref.layout(config)
         auto_rows = default_rows(config.width)
@@ -480,7 +480,7 @@ class Network:
                    loss_out=None, accumulate: bool = True, wait_for=None):
         """One fused forward + loss + backward over ``n`` samples (no host sync).
 
-        Adds (the contract of :mod:`nif_cl.params`: backward kernels add, the trainer
+        Adds (the contract of :mod:`nif_cl.nn.params`: backward kernels add, the trainer
         zeroes ``grads`` once per step) the MLP gradient into
         ``grads[mlp_offset : mlp_offset + n_params]`` and the ``s_i`` gradients into
         ``grads[loss_offset : loss_offset + 5]``; with ``accumulate=False`` it overwrites
@@ -488,9 +488,9 @@ class Network:
         ``d_inputs[:, :n_in]`` (dLoss/dinput; always overwritten) if
         ``write_d_inputs`` (allocated ``(N, n_in)`` when not given); the loss terms into
         ``loss_out`` (``LOSS_OUT_SIZE`` float32, allocated once and reused when not given;
-        layout :data:`nif_cl.loss.LOSS_OUT`).  ``targets (N, 8)`` float32, ``labels (N,)``
-        int32, optional ``weights (N,)`` float32 (see :mod:`nif_cl.loss`).  Host (numpy)
-        targets/labels/weights are validated with :func:`nif_cl.loss.check_targets` first,
+        layout :data:`nif_cl.nn.loss.LOSS_OUT`).  ``targets (N, 8)`` float32, ``labels (N,)``
+        int32, optional ``weights (N,)`` float32 (see :mod:`nif_cl.nn.loss`).  Host (numpy)
+        targets/labels/weights are validated with :func:`nif_cl.nn.loss.check_targets` first,
         raising ValueError; device data is checked by the kernel (bad samples flagged).
 
         Returns ``(loss_out, d_inputs)`` (``d_inputs`` is None without ``write_d_inputs``).
@@ -498,7 +498,7 @@ class Network:
         from .loss import check_targets
 
         if not isinstance(loss, Loss):
-            raise TypeError(f"loss must be a nif_cl.loss.Loss, got {type(loss).__name__}")
+            raise TypeError(f"loss must be a nif_cl.nn.loss.Loss, got {type(loss).__name__}")
         c = self.config
         q = self.queue
         n = _n_rows(inputs, n, "inputs")

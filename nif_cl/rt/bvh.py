@@ -66,8 +66,8 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from . import runtime
-from .reference import bvh as ref
+from .. import runtime
+from ..reference import bvh as ref
 
 __all__ = ["Bvh", "BvhStackOverflowError", "prepare_rays"]
 

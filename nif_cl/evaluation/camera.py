@@ -84,7 +84,7 @@ class Camera:
         if w * h > MAX_RENDER_PIXELS:
             raise ValueError(f"camera resolution {w}x{h} = {w * h} pixels is too large: at "
                              f"most {MAX_RENDER_PIXELS} pixels (4096x4096) per image "
-                             "(nif_cl.camera.MAX_RENDER_PIXELS)")
+                             "(nif_cl.evaluation.camera.MAX_RENDER_PIXELS)")
         object.__setattr__(self, "width", w)
         object.__setattr__(self, "height", h)
         if not _is_real(self.fov_deg) or not 0.0 < float(self.fov_deg) < 180.0:

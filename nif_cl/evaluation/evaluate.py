@@ -2,16 +2,16 @@
 
 ``evaluate(model, poses, n_rays, seed)`` draws held-out poses, makes rays of the dataset's
 kinds for each pose, asks the model (``model.trace``: traversal + encoding + MLP, the full
-query) and compares with :func:`nif_cl.metrics.compare` against
+query) and compares with :func:`nif_cl.evaluation.metrics.compare` against
 
 * ``"vs_linearized"``: the linearized ground truth on the same rays — the deformed voxels
-  traversed by :class:`nif_cl.traverse.Traverser` and the rest chords intersected with the
-  rest triangles by :class:`nif_cl.ground_truth.GroundTruth` over *all* of a ray's segments
+  traversed by :class:`nif_cl.rt.traverse.Traverser` and the rest chords intersected with the
+  rest triangles by :class:`nif_cl.rt.ground_truth.GroundTruth` over *all* of a ray's segments
   (first hit; the network's error), and
-* ``"vs_exact"``: the exact deformed mesh (:func:`nif_cl.trace.trace_reference`; the user's
+* ``"vs_exact"``: the exact deformed mesh (:func:`nif_cl.rt.trace.trace_reference`; the user's
   error),
 
-per pose and as the mean over poses (:func:`nif_cl.metrics.mean_over_poses`).  It also
+per pose and as the mean over poses (:func:`nif_cl.evaluation.metrics.mean_over_poses`).  It also
 reports ``"linearized_vs_exact"`` (the linearization error alone, DESIGN §8: watch it shrink
 as ``R`` grows), ``rays_per_s`` of ``model.trace`` and the device name.
 
@@ -21,11 +21,11 @@ Choices made here where DESIGN and the issue are silent:
   deformation's parameter box with ``numpy.random.default_rng(SeedSequence([seed,
   EVAL_STREAM]))``: a stream training does not use (the trainer draws its poses from
   ``default_rng(seed)`` and its validation poses from the stream
-  ``nif_cl.train.VALIDATION_STREAM``), so the poses are neither training nor validation
+  ``nif_cl.training.trainer.VALIDATION_STREAM``), so the poses are neither training nor validation
   poses (another stream, and a repeat has probability zero in a continuous box).  A drawn pose with inverted
   voxels (trilinear Jacobian determinant ≤ 0 at a corner) cannot be traversed and is
   redrawn; how many were is ``n_redrawn_inverted``.  Explicit ``(B, P)`` poses are used as
-  given (an inverted one raises :class:`~nif_cl.grid.InvertedVoxelsError`).
+  given (an inverted one raises :class:`~nif_cl.geometry.grid.InvertedVoxelsError`).
 * **Rays** (deformed space, rest-cube frame), mixed by ``ray_mix = (outside, secondary,
   interior)``, default ``(0.8, 0.1, 0.1)`` ("outside-in mostly"):
   outside-in rays start on a sphere 5 % larger than the deformed bounds' bounding sphere
@@ -53,7 +53,8 @@ import time
 
 import numpy as np
 
-from . import metrics, runtime
+from . import metrics
+from .. import runtime
 
 __all__ = ["evaluate", "sample_poses", "sample_rays", "linearized_reference",
            "exact_reference", "prepare_mesh", "to_json", "write_json", "EVAL_STREAM",
@@ -88,7 +89,7 @@ def _rest_corners(voxels):
 
 
 def _has_inverted(voxels, deformation, theta) -> bool:
-    from .traverse import corner_dets
+    from ..rt.traverse import corner_dets
 
     R = int(voxels.resolution)
     gids = voxels.voxel_corner_ids()
@@ -250,7 +251,7 @@ def linearized_reference(traverser, ground_truth, origins, directions, tmin=0.0,
 
 def exact_reference(rest_mesh, deformation, theta, origins, directions, queue=None):
     """The exact deformed mesh's answer as a query dict."""
-    from .trace import trace_reference
+    from ..rt.trace import trace_reference
 
     r = trace_reference(rest_mesh, deformation, theta, origins, directions, queue=queue)
     return {"hit": np.asarray(r.hit, bool), "t": np.asarray(r.t, np.float64),
@@ -259,7 +260,7 @@ def exact_reference(rest_mesh, deformation, theta, origins, directions, queue=No
 
 def prepare_mesh(model, mesh=None):
     """``(rest_mesh, voxels)`` for the references: see "The mesh" in the module docstring."""
-    from .voxelize import voxelize
+    from ..geometry.voxelize import voxelize
 
     mv = getattr(model, "voxels", None)
     if mv is None:
@@ -301,10 +302,10 @@ def evaluate(model, poses=8, n_rays=4096, seed=0, mesh=None, *, rng=None,
     """Evaluate ``model`` on held-out poses (``(B, P)`` array, or a count to draw) with
     ``n_rays`` rays per pose; ``seed`` (or a ``numpy`` Generator as ``rng``) fixes poses
     and rays.  Returns a JSON-able dict: ``vs_linearized``, ``vs_exact``,
-    ``linearized_vs_exact`` (means over poses of :func:`nif_cl.metrics.compare`),
+    ``linearized_vs_exact`` (means over poses of :func:`nif_cl.evaluation.metrics.compare`),
     ``per_pose`` (list), ``poses``, ``rays_per_s``, ``device``, counts and settings."""
-    from .ground_truth import GroundTruth
-    from .traverse import Traverser
+    from ..rt.ground_truth import GroundTruth
+    from ..rt.traverse import Traverser
 
     t_start = time.perf_counter()
     deformation = model.deformation

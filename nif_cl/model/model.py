@@ -1,10 +1,10 @@
-"""The model: a voxelized rest mesh, a deformation family and a :class:`~nif_cl.field.NeuralField`,
+"""The model: a voxelized rest mesh, a deformation family and a :class:`~nif_cl.nn.field.NeuralField`,
 with ray queries (DESIGN §9, §13), presets (DESIGN "Variants") and a checksummed model file.
 
 Queries (:meth:`Model.trace`, :meth:`Model.occluded`): rays in *deformed* space of the rest
 cube's frame, one pose ``theta``.  The rays are traversed through the deformed voxels
-(:class:`~nif_cl.traverse.Traverser`), grouped into windows of ``K`` segments
-(:class:`~nif_cl.windows.Windows`, the same windows training sees) and the network is asked
+(:class:`~nif_cl.rt.traverse.Traverser`), grouped into windows of ``K`` segments
+(:class:`~nif_cl.rt.windows.Windows`, the same windows training sees) and the network is asked
 window by window — segments ``0..K-1``, then ``K..2K-1`` for the rays that got no hit, … —
 until its occlusion probability exceeds 0.5 or the ray's segments run out.  A hit's ``t`` is rebuilt
 from the predicted distance (``Windows.reconstruct``, ``distance_space``), its normal from the
@@ -15,9 +15,9 @@ chunks (``chunk``, default: what fits the query engine's 256 MiB pool, at most 2
 state.  Rays may start inside the grid (secondary and shadow rays).  Hits count in
 the open interval ``tmin < t < tmax``: a reconstructed ``t`` at or past ``tmax`` is a miss.
 Directions are normalized; a zero or non-finite direction or origin raises ``ValueError``;
-a pose with inverted voxels raises :class:`~nif_cl.grid.InvertedVoxelsError`.
+a pose with inverted voxels raises :class:`~nif_cl.geometry.grid.InvertedVoxelsError`.
 
-How a query is run: by the model's :class:`~nif_cl.query.QueryEngine` (``query_engine()``),
+How a query is run: by the model's :class:`~nif_cl.model.query.QueryEngine` (``query_engine()``),
 a wavefront loop with every per-ray state on the device (traversal to the next window,
 encoding + MLP, hit decision, ``t`` reconstruction and ``J^{-T}`` normals all in kernels; the
 host reads one counter per iteration and the outputs once per chunk of ``chunk`` rays; pooled
@@ -32,7 +32,7 @@ pose, the traverser and the engine's buffers); training a model while another th
 queries it is not supported.
 
 Presets (:func:`preset`), every difference a field of :class:`ModelConfig` /
-:class:`~nif_cl.field.FieldConfig`:
+:class:`~nif_cl.nn.field.FieldConfig`:
 
 * ``"proposed"``: pose distribution, PE∘grid (``F = 3``), ReLU distance head + log-MSE,
   uncertainty weighting, ``distance_space = normal_space = "rest"``.
@@ -76,20 +76,20 @@ from pathlib import Path
 import numpy as np
 import pyopencl as cl
 
-from . import runtime
-from .deform import deformation_from_json
-from .encoding import EncodingConfig
-from .field import FieldConfig, NeuralField
-from .images import atomic_path
-from .loss import LossConfig
-from .bvh import check_interval
-from .mesh import Mesh, NormalizeTransform
-from .network import NetworkConfig
-from .params import ParameterLayout
+from .. import runtime
+from ..geometry.deform import deformation_from_json
+from ..nn.encoding import EncodingConfig
+from ..nn.field import FieldConfig, NeuralField
+from ..evaluation.images import atomic_path
+from ..nn.loss import LossConfig
+from ..rt.bvh import check_interval
+from ..geometry.mesh import Mesh, NormalizeTransform
+from ..nn.network import NetworkConfig
+from ..nn.params import ParameterLayout
 from .query import QueryEngine
-from .traverse import Traverser
-from .voxelize import VoxelGrid, voxelize
-from .windows import DISTANCE_SPACES, NORMAL_SPACES
+from ..rt.traverse import Traverser
+from ..geometry.voxelize import VoxelGrid, voxelize
+from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
 __all__ = ["PRESETS", "ModelConfig", "preset", "Model", "ModelFileError", "FORMAT_VERSION",
            "MAGIC", "PoseOutsideBoxError", "UnrepresentablePoseError"]
@@ -125,7 +125,7 @@ class ModelConfig:
     segments_per_query:  ``K`` segments per window (default 1).
     distance_space:      ``"rest"`` (regress ``D_rest``) or ``"deformed"`` (the paper's ``D``).
     normal_space:        ``"rest"`` (predict ``n_rest``, then ``J^{-T}``) or ``"deformed"``.
-    field:               :class:`~nif_cl.field.FieldConfig`; its ``n_points``, ``n_flags`` and
+    field:               :class:`~nif_cl.nn.field.FieldConfig`; its ``n_points``, ``n_flags`` and
                          ``n_materials`` (and a given network's ``n_in``/``n_materials``) are
                          set from ``K`` and the mesh by :meth:`resolved_field`.
     static_pose:         train on one pose only (``lsnif-static``).
@@ -248,7 +248,7 @@ class Model:
     """A trainable, queryable deformation-aware neural intersection function.
 
     ``Model(mesh, deformation, config=None, queue=None, seed=0, normalize=None)``: ``mesh``
-    a :class:`~nif_cl.mesh.Mesh`; with ``normalize=None`` a mesh whose bounds lie in
+    a :class:`~nif_cl.geometry.mesh.Mesh`; with ``normalize=None`` a mesh whose bounds lie in
     ``[0,1]^3`` is taken as already in the rest cube (``transform`` is then the identity),
     any other is normalized with ``mesh.normalized(R)`` (``normalize=True`` always does,
     ``False`` never).  The rest mesh is voxelized at ``R``; the field is built with
@@ -264,14 +264,14 @@ class Model:
         if not isinstance(self.config, ModelConfig):
             raise TypeError(f"config must be a ModelConfig, got {type(self.config).__name__}")
         if not hasattr(deformation, "forward") or not hasattr(deformation, "parameters"):
-            raise TypeError("deformation must be a nif_cl.deform.Deformation")
+            raise TypeError("deformation must be a nif_cl.Deformation")
         R = self.config.resolution
         self.deformation = deformation
         self.queue = runtime.get_queue(queue)
         self.seed = int(seed)
         if mesh is not None:
             if not isinstance(mesh, Mesh):
-                raise TypeError(f"mesh must be a nif_cl.mesh.Mesh, got {type(mesh).__name__}")
+                raise TypeError(f"mesh must be a nif_cl.Mesh, got {type(mesh).__name__}")
             if normalize is None:
                 normalize = not _in_rest_cube(mesh)
             if normalize:
@@ -329,7 +329,7 @@ class Model:
         in the rest cube; or already in the rest cube with ``normalize=False``).  Its
         voxelization must equal the model's occupancy."""
         if not isinstance(mesh, Mesh):
-            raise TypeError(f"mesh must be a nif_cl.mesh.Mesh, got {type(mesh).__name__}")
+            raise TypeError(f"mesh must be a nif_cl.Mesh, got {type(mesh).__name__}")
         if normalize is None:
             normalize = not _in_rest_cube(mesh)
         if normalize:
@@ -391,7 +391,7 @@ class Model:
         A pose outside the family's parameter box warns (:attr:`pose_outside_box`); one the
         voxels cannot represent (:attr:`UNREPRESENTABLE_RATIO`) raises
         :class:`UnrepresentablePoseError`; one with inverted voxels raises
-        :class:`~nif_cl.grid.InvertedVoxelsError`."""
+        :class:`~nif_cl.geometry.grid.InvertedVoxelsError`."""
         th = self._theta(theta)
         with self._lock:
             tr = self.traverser()
@@ -518,7 +518,7 @@ class Model:
         return out
 
     def query_engine(self) -> QueryEngine:
-        """The :class:`~nif_cl.query.QueryEngine` of this model's traverser and field (made
+        """The :class:`~nif_cl.model.query.QueryEngine` of this model's traverser and field (made
         on first use; made again when either is replaced)."""
         tr = self.traverser()
         e = self._engine
@@ -614,12 +614,12 @@ class Model:
 
     def reference_nbytes(self) -> dict:
         """What an exact tracer holds for the same mesh: ``mesh`` (float32 positions + int32
-        triangle indices), ``bvh`` (the triangle LBVH of :class:`nif_cl.trace.TriangleTracer`
+        triangle indices), ``bvh`` (the triangle LBVH of :class:`nif_cl.rt.trace.TriangleTracer`
         over it), ``total``; and ``mesh_host`` (every array of the Mesh, attributes
         included).  Needs the mesh."""
         if self.mesh is None:
             raise ValueError("reference_nbytes needs the mesh: attach_mesh() first")
-        from .trace import TriangleTracer
+        from ..rt.trace import TriangleTracer
 
         m = self.mesh
         tt = TriangleTracer(m.vertices, m.faces, queue=self.queue)
@@ -751,15 +751,15 @@ class Model:
         layout, which must describe exactly the stored floats; only then is the network
         allocated.  Header values are range-checked too: ``voxels.resolution`` in
         ``[1, 2048]`` and equal to the config's, ``voxels.eps`` finite, ``>= 0`` and below
-        half a voxel (as :func:`~nif_cl.voxelize.voxelize` requires),
+        half a voxel (as :func:`~nif_cl.geometry.voxelize.voxelize` requires),
         ``voxels.n_triangles >= -1``, ``transform.resolution`` an integer equal to the voxel
         resolution, ``transform.scale`` a number, ``seed >= 0``, ``n_materials >= 1``."""
         from types import SimpleNamespace
 
-        from .encoding import Encoding
-        from .loss import Loss
-        from .network import Network
-        from .reference import mlp as ref_mlp
+        from ..nn.encoding import Encoding
+        from ..nn.loss import Loss
+        from ..nn.network import Network
+        from ..reference import mlp as ref_mlp
 
         hdr, params = _parse(data, name)
 

@@ -368,7 +368,7 @@ def allocate_parameters(layout: ParameterLayout, components: Mapping, rng, queue
     zeroed ``grads`` on the device; returns a :class:`ParameterStore`."""
     import pyopencl.array as cla
 
-    from . import runtime
+    from .. import runtime
 
     q = runtime.get_queue(queue)
     host = layout.initial_values(components, rng, initial)

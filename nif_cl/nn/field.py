@@ -4,16 +4,16 @@ device-buffer fast path (DESIGN §9-§12).
 
 Data flow of one sample (a query window of ``K`` segments, ``n_points = 2K`` rest points):
 
-* ``points (N, n_points, 3)`` rest points → ψ (:mod:`nif_cl.encoding`) into the input matrix
+* ``points (N, n_points, 3)`` rest points → ψ (:mod:`nif_cl.nn.encoding`) into the input matrix
   columns ``[0, n_points·F_enc)`` (``F_enc = (2F+1)·L·Fdim``, ordered
   ``[point][gamma][level][feature]``); a point whose ``valid`` entry is False gives zero
   features and receives no gradient.
 * ``flags (N, n_flags)`` 0/1 (the K segment-validity flags; default all ones) → the next
   ``n_flags`` columns.  ``n_in = n_points·F_enc + n_flags``
   (:meth:`FieldConfig.resolved_network`).
-* the fused MLP (:mod:`nif_cl.network`) → heads; the loss (:mod:`nif_cl.loss`) trains them.
+* the fused MLP (:mod:`nif_cl.nn.network`) → heads; the loss (:mod:`nif_cl.nn.loss`) trains them.
 
-Parameter buffer (:mod:`nif_cl.params`): blocks ``"encoding"`` (hash tables, group
+Parameter buffer (:mod:`nif_cl.nn.params`): blocks ``"encoding"`` (hash tables, group
 ``"hash_tables"``), ``"mlp"`` (group ``"mlp_weights"``, plus ``"mlp_biases"`` with
 ``bias=True``), ``"loss"`` (the 5 ``s_i``, group ``"loss_log_vars"``), in that order, each
 starting at a multiple of 16 floats.  ``n_params`` is the number of trainable floats (the sum
@@ -22,7 +22,7 @@ of the three blocks); the device buffer (``buffer_size = layout.n_params``) also
 ``numpy.random.default_rng(seed)``, drawn block by block in layout order.
 
 Outputs of :meth:`NeuralField.infer` (all float32; what the network's heads give, see
-:mod:`nif_cl.network`):
+:mod:`nif_cl.nn.network`):
 
 ====================  =====  =============================================================
 key                   shape  meaning
@@ -47,12 +47,12 @@ batch is one step (the loss is a batch mean, so it is not chunked).
 * **Non-finite values.**  Host inputs are validated first and a problem raises ValueError
   naming it: a non-finite point in a *valid* slot (invalid slots are zeroed, so they may hold
   anything, NaN included), flags not 0/1, bad targets/labels/weights
-  (:func:`nif_cl.loss.check_targets`).  A non-finite loss or gradient that arises on the
+  (:func:`nif_cl.nn.loss.check_targets`).  A non-finite loss or gradient that arises on the
   device (e.g. a diverging learning rate) makes Adam's device guard SKIP the update: the
   parameters and moments are not touched, :attr:`last_step_finite` is False and
   :attr:`skipped_steps` counts it.  Device inputs given to the fast path are not scanned on
   the host; the kernels flag bad samples and the guard skips.
-* **Learning rate.**  The :class:`~nif_cl.optim.OptimizerConfig` schedule is honoured:
+* **Learning rate.**  The :class:`~nif_cl.nn.optim.OptimizerConfig` schedule is honoured:
   step ``k`` (0-based count of train steps, skipped ones included) uses
   ``config.optimizer.lr_at(k)``.  :meth:`set_learning_rate` replaces the base rate from the
   next step on (the schedule keeps applying to it).
@@ -72,7 +72,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import runtime
+from .. import runtime
 from .encoding import Encoding, EncodingConfig
 from .loss import LOSS_OUT_SIZE, Loss, LossConfig, LossTerms, check_targets
 from .network import Network, NetworkConfig
@@ -96,12 +96,12 @@ def _is_int(v) -> bool:
 class FieldConfig:
     """Configuration of a :class:`NeuralField`.
 
-    encoding:     :class:`~nif_cl.encoding.EncodingConfig` (paper defaults).
-    network:      :class:`~nif_cl.network.NetworkConfig`, or None (default) to derive it:
+    encoding:     :class:`~nif_cl.nn.encoding.EncodingConfig` (paper defaults).
+    network:      :class:`~nif_cl.nn.network.NetworkConfig`, or None (default) to derive it:
                   ``NetworkConfig(n_in=n_points·F_enc + n_flags, width, hidden_layers,
                   n_materials)``.  A given network must have exactly that ``n_in``.
-    loss:         :class:`~nif_cl.loss.LossConfig`.
-    optimizer:    :class:`~nif_cl.optim.OptimizerConfig`.
+    loss:         :class:`~nif_cl.nn.loss.LossConfig`.
+    optimizer:    :class:`~nif_cl.nn.optim.OptimizerConfig`.
     n_points:     encoder points per sample (``2K`` for a window of ``K`` segments; >= 1).
     n_flags:      extra 0/1 input columns (the ``K`` segment-validity flags; >= 0).
     width, hidden_layers, n_materials: used only when ``network`` is None.
@@ -204,7 +204,7 @@ class FieldConfig:
 
 @dataclass(frozen=True)
 class StepTerms(LossTerms):
-    """:class:`~nif_cl.loss.LossTerms` of a train step (computed with the parameters before
+    """:class:`~nif_cl.nn.loss.LossTerms` of a train step (computed with the parameters before
     the update) plus ``log_vars``: the learned ``s_i`` AFTER the update (TASKS order)."""
 
     log_vars: tuple = ()
@@ -214,7 +214,7 @@ class NeuralField:
     """Encoding + MLP + loss + Adam on one OpenCL queue (module docstring).
 
     ``NeuralField(config, queue=None, seed=0)``.  Attributes: ``config``, ``queue``,
-    ``layout`` (:class:`~nif_cl.params.ParameterLayout`), ``n_params`` (trainable floats),
+    ``layout`` (:class:`~nif_cl.nn.params.ParameterLayout`), ``n_params`` (trainable floats),
     ``nbytes`` (their float32 bytes), ``buffer_size`` (device buffer floats), the components
     ``encoding``, ``network``, ``loss``, ``optimizer`` and ``store`` (params/grads buffers).
     ``infer_chunk``: samples per inference launch (default 65536; any N works).
@@ -356,7 +356,7 @@ class NeuralField:
 
     @property
     def log_vars(self) -> np.ndarray:
-        """The learned ``s_i`` (5,), in :data:`nif_cl.loss.TASKS` order."""
+        """The learned ``s_i`` (5,), in :data:`nif_cl.nn.loss.TASKS` order."""
         return self.store.get("loss")
 
     def state_dict(self) -> dict:
@@ -470,7 +470,7 @@ class NeuralField:
         ``points`` float32 ``(N, n_points, 3)``, ``valid`` uint8 ``(N, n_points)`` or None,
         ``flags`` uint8 ``(N, n_flags)`` (required when ``n_flags > 0``).  Not scanned for
         NaN on the host.  Returns the network's
-        :class:`~nif_cl.network.InferenceResult` (device arrays reused by the next call of
+        :class:`~nif_cl.nn.network.InferenceResult` (device arrays reused by the next call of
         the same N: copy them out first).
         """
         n = int(points.shape[0])
@@ -538,7 +538,7 @@ class NeuralField:
         ``flags`` uint8 ``(N, n_flags)`` (required when ``n_flags > 0``); ``targets`` float32
         ``(N, 8)``; ``labels`` int32 ``(N,)``; ``weights`` float32 ``(N,)`` or None.
         Returns the loss buffer (device, ``LOSS_OUT_SIZE`` floats, reused by the next step;
-        :meth:`nif_cl.loss.Loss.read` reads it).
+        :meth:`nif_cl.nn.loss.Loss.read` reads it).
         """
         import pyopencl.array as cla
 
@@ -564,7 +564,7 @@ class NeuralField:
 
     def train_step(self, points, valid, flags, targets, labels, step_weight=None) -> StepTerms:
         """One training step on host data (module docstring); returns the step's
-        :class:`StepTerms`: the :class:`~nif_cl.loss.LossTerms` (computed with the parameters
+        :class:`StepTerms`: the :class:`~nif_cl.nn.loss.LossTerms` (computed with the parameters
         BEFORE the update) and the learned ``s_i`` after it.
 
         ``valid (N, n_points)`` bool or None (all valid); ``flags (N, n_flags)`` 0/1 or None

@@ -1,7 +1,7 @@
 """Linearized rest-space ground truth along traversal segments, on the OpenCL device.
 
 :class:`GroundTruth` intersects, for each ray, the rest chords ``r0 → r1`` of its segments
-(from :meth:`nif_cl.traverse.Traverser.traverse`) with the rest triangles listed for each
+(from :meth:`nif_cl.rt.traverse.Traverser.traverse`) with the rest triangles listed for each
 voxel (the VoxelGrid's CSR lists), in order, and reports the first hit: segment ``k`` in the
 window, chord parameter ``s``, triangle, barycentrics, absolute deformed ``t``, the
 distances ``D`` (deformed, from the window's first entry) and ``D_rest`` (along the window's
@@ -34,8 +34,8 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from . import runtime
-from .reference.ground_truth import GT_FIELDS
+from .. import runtime
+from ..reference.ground_truth import GT_FIELDS
 
 __all__ = ["GroundTruth", "GroundTruthResult"]
 
@@ -92,7 +92,7 @@ class GroundTruth:
                              "it with include_triangles)")
         for name in ("vertices", "faces", "vertex_normals", "material_ids"):
             if not hasattr(mesh, name):
-                raise TypeError(f"mesh must be a nif_cl.mesh.Mesh (missing .{name})")
+                raise TypeError(f"mesh must be a nif_cl.Mesh (missing .{name})")
         V = np.asarray(mesh.vertices, dtype=np.float64)
         F = np.asarray(mesh.faces, dtype=np.int64)
         nt = getattr(voxels, "n_triangles", None)
@@ -139,7 +139,7 @@ class GroundTruth:
 
     def compute(self, segments, window_start=0, K=None, *, albedo=True) -> GroundTruthResult:
         """Ground truth of the window ``[window_start, window_start + K)`` of every ray of
-        ``segments`` (a :class:`nif_cl.traverse.Segments`)."""
+        ``segments`` (a :class:`nif_cl.rt.traverse.Segments`)."""
         from .traverse import Segments
 
         if not isinstance(segments, Segments):

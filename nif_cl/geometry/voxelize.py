@@ -24,7 +24,7 @@ Choices made here where the paper and DESIGN are silent:
   that spans the whole grid.  The plane test runs first and the 9 edge axes only on the
   survivors.
 * **Input.** ``mesh`` is anything with ``.vertices`` ``(V,3)`` and ``.faces`` ``(F,3)``
-  (a :class:`nif_cl.mesh.Mesh`, a ``trimesh.Trimesh``) or a ``(vertices, faces)`` tuple,
+  (a :class:`nif_cl.geometry.mesh.Mesh`, a ``trimesh.Trimesh``) or a ``(vertices, faces)`` tuple,
   already in the rest cube: vertices outside ``[0,1]^3`` (beyond a round-off tolerance of
   ``1e-12``), non-finite vertices, face indices out of range, an empty mesh and
   ``resolution < 1`` raise :class:`ValueError`.

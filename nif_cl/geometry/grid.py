@@ -1,6 +1,6 @@
 """The deformed voxel grid: deformed corners, face triangles, AABBs, Jacobians, inversion.
 
-A :class:`DeformedGrid` is a :class:`~nif_cl.voxelize.VoxelGrid` (the rest voxels) plus a
+A :class:`DeformedGrid` is a :class:`~nif_cl.geometry.voxelize.VoxelGrid` (the rest voxels) plus a
 deformation ``f(x; θ)`` and one pose ``θ``.  The ``(R+1)^3`` rest corners ``(i,j,k)/R``
 are deformed with ``deformation.forward``; a deformed voxel is the hexahedron of its 8
 deformed corners (DESIGN §3–4).

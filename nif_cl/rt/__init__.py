@@ -1,0 +1,11 @@
+"""Ray tracing on the device: the BVH (``bvh``), the traversal of the deformed voxels into
+segments (``traverse``), the exact triangle tracer (``trace``), the ground truth of the
+segments' rest chords (``ground_truth``) and the windows of K segments (``windows``)."""
+from .bvh import Bvh, BvhStackOverflowError
+from .ground_truth import GroundTruth
+from .trace import TriangleTracer, trace_reference
+from .traverse import Segments, Traverser
+from .windows import Windows
+
+__all__ = ["Bvh", "BvhStackOverflowError", "GroundTruth", "TriangleTracer", "trace_reference",
+           "Segments", "Traverser", "Windows"]
