@@ -89,7 +89,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-from common import tile_rows  # noqa: E402
+from common import cpu_info, tile_rows  # noqa: E402
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.geometry import deform  # noqa: E402
 from nif_cl.evaluation import images  # noqa: E402
@@ -105,31 +105,6 @@ BACKGROUND = (1.0, 1.0, 1.0)
 
 
 # --------------------------------------------------------------------------- machine
-
-def cpu_info() -> dict:
-    """CPU model, core count and the widest x86 vector ISA from /proc/cpuinfo."""
-    model, flags = platform.processor() or "?", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            k, _, v = line.partition(":")
-            k = k.strip()
-            if k == "model name" and model in ("?", "", "x86_64"):
-                model = v.strip()
-            elif k == "flags" and not flags:
-                flags = set(v.split())
-    except OSError:
-        pass
-    if "avx512f" in flags:
-        isa = "AVX-512 (" + " ".join(sorted(f for f in flags if f.startswith("avx512"))) + ")"
-    elif "avx2" in flags:
-        isa = "AVX2 (no AVX-512)"
-    elif "avx" in flags:
-        isa = "AVX (no AVX2)"
-    else:
-        isa = "SSE only" if flags else "unknown"
-    return {"model": model, "logical_cpus": os.cpu_count(), "isa": isa,
-            "avx2": "avx2" in flags, "avx512f": "avx512f" in flags}
-
 
 def rss_bytes() -> int:
     try:

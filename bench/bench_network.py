@@ -37,15 +37,13 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-for p in (ROOT, ROOT / "bench" / "peers"):
+for p in (ROOT, ROOT / "bench", ROOT / "bench" / "peers"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
+from common import med as med_of  # noqa: E402
+
 BATCH = 16384
-
-
-def _median(xs):
-    return float(np.median(np.asarray(xs, dtype=np.float64)))
 
 
 def build_field(queue):
@@ -176,7 +174,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             fn()
             times[name].append((time.perf_counter() - t0) / steps)
-    med = {k: _median(v) for k, v in times.items()}
+    med = {k: med_of(v) for k, v in times.items()}
     if not field.last_step_finite or field.skipped_steps:
         raise SystemExit("the guard skipped benchmark steps: the timing would not be honest")
 

@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 from nif_cl import data, runtime  # noqa: E402
@@ -59,40 +60,9 @@ from nif_cl.model.model import Model, preset  # noqa: E402
 from nif_cl.reference.query import query_windows  # noqa: E402
 from nif_cl.rt.trace import TriangleTracer  # noqa: E402
 from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
+from common import cpu_info, med, outside_in_rays  # noqa: E402
 
 POSES = (np.array([2.0]), np.array([1.9]))   # twist angles (rad across the cube)
-
-
-def med(xs):
-    return float(np.median(xs)) if len(xs) else None
-
-
-def cpu_info() -> dict:
-    """CPU model and vector ISA (AVX-512 vs AVX2 moves PoCL-vs-peer ratios by ~2x)."""
-    model, flags = platform.processor() or "unknown", ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and model in ("unknown", "", platform.processor()):
-                model = line.split(":", 1)[1].strip()
-            if line.startswith("flags"):
-                flags = line.split(":", 1)[1]
-                break
-    except OSError:
-        pass
-    fl = set(flags.split())
-    isa = "AVX-512" if "avx512f" in fl else ("AVX2" if "avx2" in fl else "SSE/other")
-    return {"cpu": model, "isa": isa, "cores": os.cpu_count()}
-
-
-def outside_in_rays(lo, hi, n, rng):
-    """Origins on a sphere of 1.3x the bounding radius of the box, aimed at uniform points
-    of the box (bench_traversal.py)."""
-    c = 0.5 * (lo + hi)
-    rad = 0.5 * np.linalg.norm(hi - lo)
-    o = rng.normal(size=(n, 3))
-    o = c + 1.3 * rad * o / np.linalg.norm(o, axis=1, keepdims=True)
-    d = c + rng.uniform(-0.5, 0.5, (n, 3)) * (hi - lo) - o
-    return o, d
 
 
 def timed(fn):
@@ -252,7 +222,7 @@ def main(argv=None):
     q = runtime.default_queue()
     dev = runtime.device_name(q)
     cpu = cpu_info()
-    print(f"device: {dev}\ncpu: {cpu['cpu']} ({cpu['isa']}, {cpu['cores']} cores)")
+    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical CPUs)")
     bunny = data.load("bunny")
     fam = deform.Twist()
     print(f"mesh: bunny, {bunny.n_faces} triangles; deformation: twist", flush=True)

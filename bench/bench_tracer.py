@@ -32,12 +32,14 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 from nif_cl.evaluation.images import atomic_path  # noqa: E402
 from nif_cl import runtime  # noqa: E402
 from nif_cl.rt.bvh import Bvh  # noqa: E402
 from nif_cl.rt.trace import TriangleTracer  # noqa: E402
+from common import med  # noqa: E402
 
 
 def load_mesh(which="auto"):
@@ -73,10 +75,6 @@ def make_rays(rng, V, n):
     o = c + 2.0 * r * o / np.linalg.norm(o, axis=1, keepdims=True)
     tgt = lo + rng.random((n, 3)) * (hi - lo)
     return o, tgt - o
-
-
-def med(xs):
-    return float(np.median(xs)) if xs else None
 
 
 def timeit(fn, repeat):

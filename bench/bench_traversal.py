@@ -63,6 +63,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 from nif_cl import data, runtime  # noqa: E402
@@ -75,13 +76,10 @@ from nif_cl.reference import traverse as rt  # noqa: E402
 from nif_cl.rt.trace import TriangleTracer  # noqa: E402
 from nif_cl.rt.traverse import Traverser  # noqa: E402
 from nif_cl.geometry.voxelize import voxelize  # noqa: E402
+from common import med, outside_in_rays  # noqa: E402
 
 POSE_A = np.array([2.0])   # twist angle (rad across the cube)
 POSE_B = np.array([2.2])   # the "new pose" for refits
-
-
-def med(xs):
-    return float(np.median(xs)) if len(xs) else None
 
 
 def wall(fn):
@@ -150,17 +148,6 @@ def bench_bvh(bunny, fam, resolutions, repeat, q):
 
 
 # --------------------------------------------------------------------------- 2./3. throughput
-
-def outside_in_rays(lo, hi, n, rng):
-    """Origins on a sphere of 1.3x the bounding radius of the box, aimed at uniform points
-    of the box (tests/test_traverse.py make_rays, kind 0)."""
-    c = 0.5 * (lo + hi)
-    rad = 0.5 * np.linalg.norm(hi - lo)
-    o = rng.normal(size=(n, 3))
-    o = c + 1.3 * rad * o / np.linalg.norm(o, axis=1, keepdims=True)
-    d = c + rng.uniform(-0.5, 0.5, (n, 3)) * (hi - lo) - o
-    return o, d
-
 
 def bench_throughput(bunny, fam, n_rays, repeat, seed, q, R=32):
     mesh, _ = bunny.normalized(R)

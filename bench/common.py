@@ -19,12 +19,17 @@ Contents:
   that changes the training.
 * :func:`pick`, :func:`markdown_table`, :func:`write_json`, :func:`device_header`.
 * :func:`tile_rows`: compose image tiles into one PNG (triptychs), with labels.
+* :func:`med`, :func:`outside_in_rays`, :func:`cpu_info`: the timing median, the
+  outside-in ray set and the CPU/ISA record that the speed benches (and
+  tests/test_linearization.py) share.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import math
+import os
+import platform
 import sys
 import time
 from pathlib import Path
@@ -314,3 +319,52 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+# --------------------------------------------------------------------------- speed benches
+
+def med(xs):
+    """Median of a list of timings as a float, None for an empty list."""
+    return float(np.median(np.asarray(xs, dtype=np.float64))) if len(xs) else None
+
+
+def outside_in_rays(lo, hi, n, rng, spread=1.0):
+    """``n`` rays from a sphere of 1.3x the bounding radius of the box ``[lo, hi]``, aimed
+    at uniform points of the box's central ``spread`` fraction (per axis).  Directions are
+    not normalized.  Draws ``rng.normal`` then ``rng.uniform``, in that order."""
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    c = 0.5 * (lo + hi)
+    rad = 0.5 * np.linalg.norm(hi - lo)
+    o = rng.normal(size=(n, 3))
+    o = c + 1.3 * rad * o / np.linalg.norm(o, axis=1, keepdims=True)
+    h = 0.5 * spread
+    d = c + rng.uniform(-h, h, (n, 3)) * (hi - lo) - o
+    return o, d
+
+
+def cpu_info() -> dict:
+    """CPU model, logical CPU count and the widest x86 vector ISA from /proc/cpuinfo
+    (AVX-512 vs AVX2 moves PoCL-vs-peer ratios by about 2x): keys ``model``,
+    ``logical_cpus``, ``isa``, ``avx2``, ``avx512f``."""
+    model, flags = platform.processor() or "?", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            k, _, v = line.partition(":")
+            k = k.strip()
+            if k == "model name" and model in ("?", "", "x86_64"):
+                model = v.strip()
+            elif k == "flags" and not flags:
+                flags = set(v.split())
+    except OSError:
+        pass
+    if "avx512f" in flags:
+        isa = "AVX-512 (" + " ".join(sorted(f for f in flags if f.startswith("avx512"))) + ")"
+    elif "avx2" in flags:
+        isa = "AVX2 (no AVX-512)"
+    elif "avx" in flags:
+        isa = "AVX (no AVX2)"
+    else:
+        isa = "SSE only" if flags else "unknown"
+    return {"model": model, "logical_cpus": os.cpu_count(), "isa": isa,
+            "avx2": "avx2" in flags, "avx512f": "avx512f" in flags}

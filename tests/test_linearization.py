@@ -15,6 +15,9 @@ conventions ask for), and voxelized at each R.  Then one deformed mesh, one set 
 the linearization changes.  (Mapping rays through each R's NormalizeTransform instead
 would compare different deformed shapes.)
 """
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -24,6 +27,9 @@ from nif_cl.rt.ground_truth import GroundTruth
 from nif_cl.rt.trace import trace_reference
 from nif_cl.rt.traverse import Traverser
 from nif_cl.geometry.voxelize import voxelize
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from common import outside_in_rays as _outside_in_rays  # noqa: E402
 
 RESOLUTIONS = (16, 32, 64)
 N_RAYS = 30_000
@@ -44,14 +50,8 @@ def scene():
 
 def outside_in_rays(points, n, rng):
     """Rays from a sphere of 1.3x the bounding radius of ``points`` aimed at uniform points
-    of the central 90 % of their bounding box."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    c = 0.5 * (lo + hi)
-    rad = 0.5 * np.linalg.norm(hi - lo)
-    o = rng.normal(size=(n, 3))
-    o = c + 1.3 * rad * o / np.linalg.norm(o, axis=1, keepdims=True)
-    d = c + rng.uniform(-0.45, 0.45, (n, 3)) * (hi - lo) - o
-    return o, d
+    of the central 90 % of their bounding box (bench/common.py's outside_in_rays)."""
+    return _outside_in_rays(points.min(axis=0), points.max(axis=0), n, rng, spread=0.9)
 
 
 def angle_deg(a, b):

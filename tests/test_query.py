@@ -17,6 +17,7 @@ from nif_cl.reference import query as refq
 from nif_cl.reference import windows as ref
 from nif_cl.rt.traverse import Traverser
 from nif_cl.rt.windows import Windows, enumerate_windows
+from conftest import require
 
 R = 16
 
@@ -148,6 +149,7 @@ def test_engine_equals_host_window_twin(model):
     a correctly rounded sqrt/division that a device computes differently).  With tmin
     (secondary and interior rays), a finite tmax that cuts hits, chunks of 1100 rays, and the
     engine's host-network path (same answers)."""
+    require(None, "fp64")
     rng = np.random.default_rng(21)
     theta = np.array([-1.5])
     o, d, tmin = rays_for(model, theta, 3000, rng)
@@ -178,6 +180,7 @@ def test_engine_equals_host_window_twin(model):
 def test_engine_other_spaces(mesh, spaces):
     """The deformed distance space (t = t0_first + D, snapped into a segment) and the
     deformed normal space (the prediction normalized): equal to the twin as above."""
+    require(None, "fp64")
     ds, ns = spaces
     m = Model(mesh, deform.Bend(), preset("proposed", resolution=R, segments_per_query=3,
                                           distance_space=ds, normal_space=ns), seed=3)
