@@ -11,7 +11,8 @@ import pyopencl.array as cla
 import pytest
 
 from nif_cl import runtime
-from nif_cl.rt.bvh import Bvh, BvhStackOverflowError, prepare_rays
+from nif_cl.rt.bvh import Bvh, BvhStackOverflowError
+from nif_cl.rt.rays import prepare_rays
 from nif_cl.reference import bvh as ref
 
 KEYS = ("codes", "order", "sorted_codes", "child", "parent", "lower", "upper")

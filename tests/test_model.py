@@ -214,11 +214,11 @@ def test_chunking_is_invisible_and_occluded_agrees(model):
 
 def test_query_bad_input(model):
     o = np.array([[0.5, 0.5, -1.0], [0.5, 0.5, -1.0]])
-    with pytest.raises(ValueError, match="zero or non-finite direction.*first index 1"):
+    with pytest.raises(ValueError, match=r"1 ray direction\(s\) are zero or non-finite.*first at index 1"):
         model.trace(o, np.array([[0, 0, 1.0], [0, 0, 0]]), [0.0])
-    with pytest.raises(ValueError, match="non-finite direction"):
+    with pytest.raises(ValueError, match=r"ray direction\(s\) are zero or non-finite"):
         model.trace(o, np.array([[0, 0, 1.0], [np.nan, 0, 1]]), [0.0])
-    with pytest.raises(ValueError, match="non-finite origin"):
+    with pytest.raises(ValueError, match=r"ray origin\(s\) are NaN, infinite"):
         model.trace(np.array([[np.inf, 0, 0]]), np.array([[0, 0, 1.0]]), [0.0])
     with pytest.raises(ValueError, match="one pose"):
         model.trace(o, o, np.zeros((2, 1)))

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from nif_cl.rt.bvh import BvhStackOverflowError, prepare_rays
+from nif_cl.rt.bvh import BvhStackOverflowError
+from nif_cl.rt.rays import prepare_rays
 from nif_cl.reference import bvh as refbvh
 from nif_cl.reference import triangle as reftri
 from nif_cl.rt.trace import (TriangleTracer, clear_tracer_cache, deformed_vertex_normals,

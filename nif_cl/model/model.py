@@ -82,7 +82,7 @@ from ..nn.encoding import EncodingConfig
 from ..nn.field import FieldConfig, NeuralField
 from ..evaluation.images import atomic_path
 from ..nn.loss import LossConfig
-from ..rt.bvh import check_interval
+from ..rt.rays import check_interval, validate_rays
 from ..geometry.mesh import Mesh, NormalizeTransform
 from ..nn.network import NetworkConfig
 from ..nn.params import ParameterLayout
@@ -461,24 +461,13 @@ class Model:
     # ------------------------------------------------------------------ queries
     @staticmethod
     def _rays(origins, directions, tmin, tmax):
-        o = np.asarray(origins, dtype=np.float64)
-        d = np.asarray(directions, dtype=np.float64)
-        if o.ndim != 2 or o.shape[1] != 3 or d.shape != o.shape:
-            raise ValueError(f"origins and directions must both be (n, 3), got {o.shape} and "
-                             f"{d.shape}")
+        o, d, ss, _ = validate_rays(origins, directions)     # the one ray check (rt/rays.py)
         n = o.shape[0]
-        bad = ~np.isfinite(o).all(axis=1)
-        if bad.any():
-            raise ValueError(f"{int(bad.sum())} rays have a non-finite origin (first index "
-                             f"{int(np.flatnonzero(bad)[0])})")
-        with np.errstate(invalid="ignore", over="ignore"):
-            ln = np.linalg.norm(d, axis=1)
-        bad = ~(np.isfinite(ln) & (ln > 0) & np.isfinite(d).all(axis=1))
-        if bad.any():
-            raise ValueError(f"{int(bad.sum())} rays have a zero or non-finite direction "
-                             f"(first index {int(np.flatnonzero(bad)[0])})")
+        if ss is None:                  # huge or tiny directions: scale by the largest first
+            d = d / np.abs(d).max(axis=1)[:, None]
+        d = d / np.linalg.norm(d, axis=1)[:, None]
         t0, t1 = check_interval(tmin, tmax, n)
-        return o, d / ln[:, None], np.broadcast_to(t0, (n,)), np.broadcast_to(t1, (n,))
+        return o, d, np.broadcast_to(t0, (n,)), np.broadcast_to(t1, (n,))
 
     def trace(self, origins, directions, theta, tmin=0.0, tmax=np.inf, chunk=None) -> dict:
         """Closest hits of deformed-space rays at pose ``theta`` (module docstring).

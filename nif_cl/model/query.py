@@ -48,7 +48,7 @@ import pyopencl as cl
 import pyopencl.array as cla
 
 from .. import runtime
-from ..rt.bvh import prepare_rays
+from ..rt.rays import prepare_rays
 from ..rt.traverse import STATUS_GUARD, STATUS_STACK
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 

@@ -69,7 +69,8 @@ import numpy as np
 import pyopencl.array as cla
 
 from .. import runtime
-from .bvh import Bvh, BvhStackOverflowError, check_interval, prepare_rays, _Launcher
+from .bvh import Bvh, BvhStackOverflowError, _Launcher
+from .rays import check_interval, prepare_rays
 
 __all__ = ["TriangleTracer", "TraceResult", "trace_reference", "clear_tracer_cache",
            "BvhStackOverflowError"]
