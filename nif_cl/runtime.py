@@ -303,7 +303,18 @@ class Program:
         self.filename = filename
         self.options = options
         self._kernels: dict = {}
+        self._launch_locks: dict = {}
         self._klock = threading.Lock()
+
+    def launch_lock(self, name: str) -> "threading.Lock":
+        """The lock that guards the arguments of kernel ``name`` (a ``cl.Kernel`` holds its
+        arguments as shared state: two threads setting them at once would interleave);
+        :class:`Launcher` takes it around set-arguments + enqueue."""
+        with self._klock:
+            lk = self._launch_locks.get(name)
+            if lk is None:
+                lk = self._launch_locks[name] = threading.Lock()
+            return lk
 
     def kernel(self, name: str) -> "cl.Kernel":
         k = self._kernels.get(name)
@@ -375,6 +386,46 @@ def build_program(q, filename: str, defines: Mapping | None = None,
         prg = Program(built, str(path), all_opts)
         _programs[key] = prg
         return prg
+
+
+# --------------------------------------------------------------------------- launching
+
+class Launcher:
+    """One kernel of a built :class:`Program`, launched over ``n`` work-items in 1-D.
+
+    ``Launcher(program, name, queue, local_size=None, max_local=64)``: the work-group size is
+    ``local_size`` when given (it must not exceed the kernel's limit on the device), else
+    ``min(max_local, the kernel's and the device's limits)``, read at run time.
+    ``launcher(queue, n, *args, wait_for=None)`` sets the arguments and enqueues
+    ``round_up(max(n, 1), local)`` work-items (kernels check ``gid < n``) and returns the
+    ``cl.Event``.  Setting the arguments and enqueueing happen under the kernel's
+    :meth:`Program.launch_lock`, so launchers of one kernel may be used from several threads.
+    """
+
+    def __init__(self, program: Program, name: str, queue, local_size: int | None = None,
+                 max_local: int = 64):
+        self.name = name
+        self.kernel = program.kernel(name)
+        self._lock = program.launch_lock(name)
+        q = get_queue(queue)
+        kmax = int(self.kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
+                                                   q.device))
+        if local_size is None:
+            self.local_size = int(max(1, min(int(max_local), kmax,
+                                             device_info(q).max_work_group_size)))
+        else:
+            self.local_size = int(local_size)
+            if not 1 <= self.local_size <= kmax:
+                raise ValueError(f"local size {self.local_size} for kernel {name!r} is outside "
+                                 f"[1, {kmax}] (the kernel's limit on {q.device.name})")
+
+    def __call__(self, queue, n: int, *args, wait_for=None) -> "cl.Event":
+        ls = self.local_size
+        g = round_up(max(int(n), 1), ls)
+        with self._lock:
+            self.kernel.set_args(*args)
+            return cl.enqueue_nd_range_kernel(queue, self.kernel, (g,), (ls,),
+                                              wait_for=wait_for)
 
 
 # --------------------------------------------------------------------------- small helpers

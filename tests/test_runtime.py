@@ -79,3 +79,56 @@ def test_every_shipped_kernel_builds(queue):
     for f in files:
         prg = runtime.build_program(queue, f.name)
         assert prg.program.kernel_names  # at least one kernel per file
+
+
+def test_launcher_rounds_up_and_returns_the_event(queue):
+    prg = runtime.build_program(queue, "selftest.cl", {"SCALE": 2.0, "OFFSET": 1.0})
+    k = runtime.Launcher(prg, "affine", queue)
+    assert 1 <= k.local_size <= 64
+    x = np.arange(101, dtype=np.float32)          # not a multiple of the work-group size
+    xd = cla.to_device(queue, x)
+    yd = cla.zeros_like(xd)
+    ev = k(queue, x.size, xd.data, yd.data, np.int32(x.size))
+    assert isinstance(ev, cl.Event)
+    ev.wait()
+    np.testing.assert_array_equal(yd.get(), 2 * x + 1)   # exact: small integers
+    assert k(queue, 0, xd.data, yd.data, np.int32(0)) is not None   # n = 0: one idle group
+    fixed = runtime.Launcher(prg, "affine", queue, local_size=1)
+    assert fixed.local_size == 1
+    with pytest.raises(ValueError, match="local size 100000 for kernel 'affine' is outside"):
+        runtime.Launcher(prg, "affine", queue, local_size=100000)
+
+
+def test_launcher_is_safe_from_threads(queue):
+    """Launchers of one kernel object share one lock (what makes set-arguments + enqueue
+    atomic across threads), and two threads launching that kernel with different arguments
+    many times each get their own results.  (Without the lock the race window is narrow:
+    an unlocked variant of this loop showed no failure in 600 launches on PoCL, so the
+    shared-lock assert is the part that fails if the guard is lost.)"""
+    import threading
+
+    prg = runtime.build_program(queue, "selftest.cl", {"SCALE": 2.0, "OFFSET": 1.0})
+    a = runtime.Launcher(prg, "affine", queue)
+    b = runtime.Launcher(prg, "affine", queue)
+    assert a._lock is b._lock is prg.launch_lock("affine")
+    assert prg.launch_lock("atomic_sum") is not a._lock
+    n = 4096
+    xs = [np.full(n, v, np.float32) for v in (3.0, 5.0)]
+    bad = []
+
+    def work(x):
+        q = cl.CommandQueue(queue.context)
+        k = runtime.Launcher(prg, "affine", q)
+        xd = cla.to_device(q, x)
+        for _ in range(200):
+            yd = cla.zeros(q, n, np.float32)
+            k(q, n, xd.data, yd.data, np.int32(n))
+            if not np.array_equal(yd.get(), 2 * x + 1):
+                bad.append(float(x[0]))
+
+    ts = [threading.Thread(target=work, args=(x,)) for x in xs]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert not bad

@@ -97,19 +97,10 @@ def _radix_sorter(ctx):
     return hit[1]
 
 
-class _Launcher:
-    """A kernel fetched once, with a work-group size read from the device."""
-
-    def __init__(self, prg, name, queue):
-        self.kernel = prg.kernel(name)
-        dev = queue.device
-        kmax = self.kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev)
-        info = runtime.device_info(queue)
-        self.wg = int(max(1, min(64, kmax, info.max_work_group_size)))
-
-    def __call__(self, queue, n, *args):
-        g = runtime.round_up(max(int(n), 1), self.wg)
-        return self.kernel(queue, (g,), (self.wg,), *args)
+def _Launcher(prg, name, queue):
+    """A kernel fetched once, with a work-group size read from the device
+    (:class:`nif_cl.runtime.Launcher`)."""
+    return runtime.Launcher(prg, name, queue)
 
 
 def _is_device_array(a):

@@ -31,7 +31,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pyopencl as cl
 import pyopencl.array as cla
 
 from .. import runtime
@@ -132,10 +131,8 @@ class GroundTruth:
         }
         self.program = runtime.build_program(q, "ground_truth.cl",
                                              {"GT_QSCALE": QSCALE, "GT_QOFF": QOFF})
-        self._k = self.program.kernel("ground_truth")
-        info = runtime.device_info(q)
-        kmax = self._k.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, q.device)
-        self.local_size = int(max(1, min(64, kmax, info.max_work_group_size)))
+        self._k = runtime.Launcher(self.program, "ground_truth", q)
+        self.local_size = self._k.local_size
 
     def compute(self, segments, window_start=0, K=None, *, albedo=True) -> GroundTruthResult:
         """Ground truth of the window ``[window_start, window_start + K)`` of every ray of
@@ -185,10 +182,9 @@ class GroundTruth:
         }
         d_ws = cla.to_device(q, ws)
         sp = 1 if sd["pose"].size == n and n > 1 else 0
-        ls = self.local_size
         q.finish()
         t0 = time.perf_counter()
-        self._k(q, (runtime.round_up(n, ls),), (ls,), np.int32(n),
+        self._k(q, n, np.int32(n),
                 np.int32(segments.max_segments), np.int32(self.n_occupied),
                 np.int32(self.resolution), sd["voxel"].data, sd["t0"].data, sd["t1"].data,
                 sd["r0"].data, sd["r1"].data, sd["count"].data, sd["pose"].data,

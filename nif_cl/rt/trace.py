@@ -69,7 +69,7 @@ import numpy as np
 import pyopencl.array as cla
 
 from .. import runtime
-from .bvh import Bvh, BvhStackOverflowError, _Launcher
+from .bvh import Bvh, BvhStackOverflowError
 from .rays import check_interval, prepare_rays
 
 __all__ = ["TriangleTracer", "TraceResult", "trace_reference", "clear_tracer_cache",
@@ -168,10 +168,10 @@ class TriangleTracer:
         self.stack_size = int(stack_size)
         defines = {} if self.stack_size == _DEFAULT_STACK else {"BVH_STACK_SIZE": self.stack_size}
         prg = runtime.build_program(q, "trace.cl", defines)
-        self._k_bounds = _Launcher(prg, "tri_bounds", q)
-        self._k_gather = _Launcher(prg, "tri_gather", q)
-        self._k_closest = _Launcher(prg, "trace_closest", q)
-        self._k_any = _Launcher(prg, "trace_any", q)
+        self._k_bounds = runtime.Launcher(prg, "tri_bounds", q)
+        self._k_gather = runtime.Launcher(prg, "tri_gather", q)
+        self._k_closest = runtime.Launcher(prg, "trace_closest", q)
+        self._k_any = runtime.Launcher(prg, "trace_any", q)
         self._verts = cla.to_device(q, self.vertices32 if self.num_vertices else np.zeros((1, 3), np.float32))
         self._faces = cla.to_device(q, self.faces if nf else np.zeros((1, 3), np.int32))
         self._tris = cla.zeros(q, 4 * 3 * max(nf, 1), np.float32)
