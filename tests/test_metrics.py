@@ -62,3 +62,48 @@ def test_mean_over_poses_ignores_nan():
     assert m == {"distance_mae": 1.0, "n_rays": 5, "n_both_hit": 1}
     with pytest.raises(ValueError):
         metrics.mean_over_poses([])
+
+
+def _holes_brute(ph, rh, k):
+    H, W = ph.shape
+    out = np.zeros_like(ph)
+    for y in range(H):
+        for x in range(W):
+            if rh[y, x] and not ph[y, x]:
+                c = sum(ph[y + dy, x + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+                        if (dy or dx) and 0 <= y + dy < H and 0 <= x + dx < W)
+                out[y, x] = c >= k
+    return out
+
+
+def test_isolated_holes_against_brute_force():
+    rng = np.random.default_rng(31)
+    for p in (0.3, 0.7, 0.95):
+        ph = rng.random((23, 17)) < p
+        rh = rng.random((23, 17)) < 0.8
+        for k in (1, 5, 8):
+            np.testing.assert_array_equal(metrics.isolated_holes(ph, rh, k),
+                                          _holes_brute(ph, rh, k))
+
+
+def test_image_metrics_counts_a_speckle_not_an_edge():
+    ref = np.zeros((9, 9), bool)
+    ref[2:7, 2:7] = True
+    pred = ref.copy()
+    pred[4, 4] = False          # a hole inside: 8 hit neighbours
+    pred[2, 2] = False          # a corner pixel missed: 2 hit neighbours, a silhouette error
+    m = metrics.image_metrics(pred, ref)
+    assert m["isolated_holes"] == 1 and m["n_ref_hit_pixels"] == 25
+    assert m["isolated_holes_per_million"] == 1e6 / 25
+    assert np.isnan(m["normal_deg_p95"])
+    n = np.zeros((9, 9, 3))
+    n[..., 2] = 1.0
+    npred = n.copy()
+    npred[3, 3] = (np.sin(np.radians(20)), 0, np.cos(np.radians(20)))
+    m = metrics.image_metrics(pred, ref, npred, n)
+    assert m["normal_deg_median"] == 0.0
+    assert abs(m["normal_frac_above_15deg"] - 1 / 23) < 1e-12     # 23 pixels hit in both
+    with pytest.raises(ValueError, match="2-D images of one shape"):
+        metrics.image_metrics(pred.ravel(), ref.ravel())
+    with pytest.raises(ValueError, match="2-D images of one shape"):
+        metrics.isolated_holes(pred, ref[:8])

@@ -23,18 +23,73 @@ Over all rays:
 
 A metric with nothing to average over (no ray hit in both, no reference miss …) is NaN,
 never a made-up 0.
+
+Over an image (:func:`image_metrics`, the render error maps):
+
+- ``isolated_holes``: false misses (reference hit, prediction miss) at least 5 of whose 8
+  neighbours are predicted hits (neighbours outside the image count as misses): the speckle
+  holes a renderer shows; ``isolated_holes_per_million`` per million reference-hit pixels;
+- ``normal_deg_median``, ``normal_deg_p95``, ``normal_frac_above_15deg``: the distribution
+  of the normal error over pixels where both hit.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["compare", "mean_over_poses", "METRIC_NAMES"]
+__all__ = ["compare", "mean_over_poses", "METRIC_NAMES", "image_metrics", "isolated_holes",
+           "IMAGE_METRIC_NAMES", "HOLE_MIN_NEIGHBOURS"]
 
 METRIC_NAMES = (
     "distance_mae", "distance_mae_voxels", "normal_deg", "albedo_l1", "albedo_psnr",
     "material_accuracy", "hit_accuracy", "false_hit_rate", "false_miss_rate", "iou",
     "n_rays", "n_both_hit",
 )
+
+
+IMAGE_METRIC_NAMES = ("isolated_holes", "isolated_holes_per_million", "normal_deg_median",
+                      "normal_deg_p95", "normal_frac_above_15deg", "n_ref_hit_pixels")
+
+#: a false miss is an isolated hole when at least this many of its 8 neighbours are hits
+HOLE_MIN_NEIGHBOURS = 5
+
+
+def isolated_holes(pred_hit, ref_hit, min_neighbours: int = HOLE_MIN_NEIGHBOURS) -> np.ndarray:
+    """``(H, W) bool``: the false misses of ``pred_hit`` against ``ref_hit`` (both ``(H, W)``
+    bool) at least ``min_neighbours`` of whose 8 neighbours are predicted hits; pixels
+    outside the image count as misses."""
+    ph = np.asarray(pred_hit, dtype=bool)
+    rh = np.asarray(ref_hit, dtype=bool)
+    if ph.shape != rh.shape or ph.ndim != 2:
+        raise ValueError(f"hit masks must be 2-D images of one shape, got {ph.shape} and "
+                         f"{rh.shape}")
+    pad = np.pad(ph, 1).astype(np.int32)
+    H, W = ph.shape
+    count = sum(pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+                for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
+    return rh & ~ph & (count >= int(min_neighbours))
+
+
+def image_metrics(pred_hit, ref_hit, pred_normal=None, ref_normal=None) -> dict:
+    """The image metrics of the module docstring for ``(H, W)`` hit masks and, for the
+    normal-error distribution, ``(H, W, 3)`` normals (omitted: those entries are NaN)."""
+    holes = isolated_holes(pred_hit, ref_hit)
+    rh = np.asarray(ref_hit, dtype=bool)
+    n_ref = int(rh.sum())
+    out = {"isolated_holes": int(holes.sum()), "n_ref_hit_pixels": n_ref,
+           "isolated_holes_per_million": _ratio(1e6 * holes.sum(), n_ref)}
+    nan = float("nan")
+    out.update(normal_deg_median=nan, normal_deg_p95=nan, normal_frac_above_15deg=nan)
+    if pred_normal is not None and ref_normal is not None:
+        both = np.asarray(pred_hit, dtype=bool) & rh
+        if both.any():
+            a = _unit(np.asarray(pred_normal)[both])
+            b = _unit(np.asarray(ref_normal)[both])
+            ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1),
+                                        np.sum(a * b, axis=-1)))
+            out.update(normal_deg_median=float(np.median(ang)),
+                       normal_deg_p95=float(np.percentile(ang, 95)),
+                       normal_frac_above_15deg=float((ang > 15.0).mean()))
+    return out
 
 
 def _ratio(num, den):

@@ -10,8 +10,9 @@ Files (``Image.write(dir, stem)``): ``<stem>.exr`` with channels ``N.X N.Y N.Z``
 ``albedo.R albedo.G albedo.B``, ``Z`` (distance; 0 on a miss since EXR viewers dislike inf),
 ``material`` (float id, −1 on a miss) and ``hit``; PNG previews ``<stem>_normal.png``,
 ``<stem>_albedo.png``, ``<stem>_depth.png``, ``<stem>_material.png``.
-``write_comparison`` adds error maps (distance, normal angle, albedo, hit disagreement)
-against a reference image.
+``write_comparison`` adds error maps (distance, normal angle, albedo, hit disagreement with
+isolated holes in yellow) against a reference image; :func:`image_metrics` gives the image's
+isolated holes per million hit pixels and the normal-error distribution.
 """
 from __future__ import annotations
 
@@ -20,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import images
+from . import images, metrics
 from .camera import Camera
 
-__all__ = ["Image", "render", "render_reference", "render_animation", "write_comparison", "Camera"]
+__all__ = ["Image", "render", "render_reference", "render_animation", "write_comparison",
+           "error_maps", "image_metrics", "Camera"]
 
 
 @dataclass
@@ -127,7 +129,13 @@ def error_maps(pred: Image, ref: Image) -> dict:
     ang = np.where(both, np.degrees(np.arccos(np.clip(cosang, -1, 1))), nan)
     alb = np.where(both, np.abs(pred.albedo - ref.albedo).mean(-1), nan)
     return {"distance": dist, "normal_deg": ang, "albedo": alb, "hit_mismatch": pred.hit != ref.hit,
-            "both": both}
+            "both": both, "isolated_holes": metrics.isolated_holes(pred.hit, ref.hit)}
+
+
+def image_metrics(pred: Image, ref: Image) -> dict:
+    """:func:`nif_cl.evaluation.metrics.image_metrics` of two images (isolated holes, the
+    normal-error distribution)."""
+    return metrics.image_metrics(pred.hit, ref.hit, pred.normal, ref.normal)
 
 
 def write_comparison(pred: Image, ref: Image, directory, stem: str, voxel_size: float) -> list:
@@ -154,6 +162,7 @@ def write_comparison(pred: Image, ref: Image, directory, stem: str, voxel_size: 
     mism[pred.hit & ~ref.hit] = (1.0, 0.2, 0.2)   # false hit: red
     mism[~pred.hit & ref.hit] = (0.2, 0.5, 1.0)   # false miss: blue
     mism[pred.hit & ref.hit] = (0.25, 0.25, 0.25)
+    mism[e["isolated_holes"]] = (1.0, 1.0, 0.0)   # isolated hole (speckle): yellow
     images.write_png(p, mism)
     paths.append(p)
     return paths
