@@ -255,7 +255,7 @@ def test_bend_small_angles_no_division_by_zero():
 
 
 def test_bend_series_match_direct_formulas_near_the_switch():
-    from nif_cl.geometry.deform import _cos_m1, _one_minus_cos_over_t, _sinc_m1
+    from nif_cl.geometry.deform.base import _cos_m1, _one_minus_cos_over_t, _sinc_m1
 
     # the series branch is |t| < 0.01; there the direct forms are still accurate to
     # ~ε/|value| ≤ 3e-11 relative (values ≥ 4e-6 at |t| ≥ 0.005), and the truncated series
