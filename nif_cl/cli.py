@@ -267,9 +267,10 @@ def parse_keyframes(text, deformation):
 
 def _camera_for(model, thetas, width, height, azimuth, elevation):
     from .evaluation.camera import Camera
-    from .evaluation.evaluate import _rest_corners
+    from .geometry.topology import VoxelTopology
 
-    X = np.concatenate([np.asarray(model.deformation.forward(_rest_corners(model.voxels), th))
+    rest = VoxelTopology.of(model.voxels).used_rest_corners
+    X = np.concatenate([np.asarray(model.deformation.forward(rest, th))
                         for th in np.atleast_2d(thetas)])
     return Camera.orbit(X.min(0), X.max(0), azimuth_deg=azimuth, elevation_deg=elevation,
                         width=width, height=height)

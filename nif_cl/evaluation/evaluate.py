@@ -81,24 +81,20 @@ def _rng(seed_or_rng, stream=EVAL_STREAM):
 
 
 def _rest_corners(voxels):
-    R = int(voxels.resolution)
-    used = np.unique(voxels.voxel_corner_ids())
-    R1 = R + 1
-    ijk = np.stack([used // (R1 * R1), (used // R1) % R1, used % R1], axis=1)
-    return ijk.astype(np.float64) / R
+    """``(M,3)`` rest positions of the corners used by occupied voxels (read-only; the
+    shared :attr:`VoxelTopology.used_rest_corners <nif_cl.geometry.topology.VoxelTopology>`)."""
+    from ..geometry.topology import VoxelTopology
+
+    return VoxelTopology.of(voxels).used_rest_corners
 
 
 def _has_inverted(voxels, deformation, theta) -> bool:
-    from ..rt.traverse import corner_dets
+    from ..geometry.topology import VoxelTopology
 
-    R = int(voxels.resolution)
-    gids = voxels.voxel_corner_ids()
-    used, inv = np.unique(gids, return_inverse=True)
-    R1 = R + 1
-    ijk = np.stack([used // (R1 * R1), (used // R1) % R1, used % R1], axis=1) / R
-    X = np.asarray(deformation.forward(ijk, np.asarray(theta, np.float64)), np.float64)
-    C8 = X[inv.reshape(-1, 8)]
-    return bool((corner_dets(C8, R) <= 0).any())
+    topo = VoxelTopology.of(voxels)
+    X = np.asarray(deformation.forward(topo.used_rest_corners, np.asarray(theta, np.float64)),
+                   np.float64)
+    return bool(topo.inverted(X).any())
 
 
 def sample_poses(deformation, n, seed_or_rng, voxels=None):

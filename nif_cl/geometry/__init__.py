@@ -10,9 +10,11 @@ from .deform import (Bend, Compose, Deformation, DeformationInverseError, Identi
                      deformation_from_json)
 from .grid import DeformedGrid, InvertedVoxelsError
 from .mesh import Mesh, MeshError, NormalizeTransform, load_mesh
+from .topology import VoxelTopology
 from .voxelize import VoxelGrid
 
 __all__ = ["deform", "Deformation", "Identity", "Twist", "Bend", "Taper", "Stretch", "SineWave",
            "LinearBlendSkinning", "Compose", "Parameter", "DeformationInverseError",
            "deformation_from_json", "DeformedGrid", "InvertedVoxelsError", "Mesh", "MeshError",
            "NormalizeTransform", "load_mesh", "VoxelGrid"]
+__all__ += ["VoxelTopology"]

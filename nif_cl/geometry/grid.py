@@ -3,7 +3,10 @@
 A :class:`DeformedGrid` is a :class:`~nif_cl.geometry.voxelize.VoxelGrid` (the rest voxels) plus a
 deformation ``f(x; θ)`` and one pose ``θ``.  The ``(R+1)^3`` rest corners ``(i,j,k)/R``
 are deformed with ``deformation.forward``; a deformed voxel is the hexahedron of its 8
-deformed corners (DESIGN §3–4).
+deformed corners (DESIGN §3–4).  What does not depend on the pose (corner tables, face
+triangles, face neighbours, rest corners) is the grid's
+:class:`~nif_cl.geometry.topology.VoxelTopology`, shared with the traverser; a DeformedGrid is
+that topology plus one pose.
 
 Choices made here where the paper and DESIGN are silent:
 
@@ -23,7 +26,9 @@ Choices made here where the paper and DESIGN are silent:
   At a corner the columns are ``R`` times the three voxel edges leaving that corner, so
   :attr:`corner_det` is ``R^3 · det(edges)``.
 * **Inversion.**  A voxel is inverted when ``corner_det ≤ 0`` at any of its 8 corners
-  (DESIGN §3).  This is the standard corner test; it does not prove the trilinear map is
+  (DESIGN §3), with ``corner_det`` in closed form
+  (:func:`~nif_cl.geometry.topology.corner_dets`, the one determinant rule the traverser
+  uses too).  This is the standard corner test; it does not prove the trilinear map is
   injective inside the voxel.  Construction raises :class:`InvertedVoxelsError` unless
   ``allow_inverted=True``; :attr:`inverted` is the mask either way.
 * **Corners.**  All ``(R+1)^3`` corners are deformed (not only those of occupied voxels),
@@ -38,20 +43,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from .topology import FACE_NORMALS, FACE_QUADS, VoxelTopology, corner_dets, inverted_mask
+
 __all__ = ["DeformedGrid", "InvertedVoxelsError", "FACE_QUADS", "FACE_NORMALS",
            "trilinear_weights", "trilinear_weight_grads"]
 
-# Local corner c = dx + 2*dy + 4*dz; quads counter-clockwise seen from outside.
-FACE_QUADS = np.array([
-    [0, 4, 6, 2],  # 0: -x
-    [1, 3, 7, 5],  # 1: +x
-    [0, 1, 5, 4],  # 2: -y
-    [2, 6, 7, 3],  # 3: +y
-    [0, 2, 3, 1],  # 4: -z
-    [4, 5, 7, 6],  # 5: +z
-], dtype=np.int64)
-FACE_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1],
-                         [0, 0, 1]], dtype=np.float64)
 _LOCAL = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], dtype=np.float64)
 
 
@@ -113,32 +109,22 @@ def _as_theta(theta, deformation):
     return th
 
 
-def _face_corner_ids(corner_ids):
-    """``(N,12,3)`` global corner ids of the face triangles from ``(N,8)`` corner ids."""
-    N = corner_ids.shape[0]
-    quads = corner_ids[:, FACE_QUADS]  # (N,6,4)
-    start = np.argmin(quads, axis=2)  # (N,6): smallest global id
-    rot = (start[..., None] + np.arange(4)) % 4
-    q = np.take_along_axis(quads, rot, axis=2)
-    tris = np.empty((N, 6, 2, 3), dtype=np.int64)
-    tris[:, :, 0] = q[:, :, [0, 1, 2]]
-    tris[:, :, 1] = q[:, :, [0, 2, 3]]
-    return tris.reshape(N, 12, 3)
-
-
 class DeformedGrid:
     """Occupied voxels of ``voxels`` deformed by ``deformation`` at pose ``theta``.
 
-    Attributes: ``voxels``, ``deformation``, ``theta``, ``resolution``, ``rest_corners``
-    and ``corners`` ``((R+1)^3,3) float64``, ``corners_f32`` (C-contiguous float32 copy for
-    the device), ``corner_ids (N,8)``, ``face_corner_ids (N,12,3) int64``,
-    ``face_neighbors (N,6) int32`` (occupied index across each face or −1),
-    ``lowers/uppers (N,3)`` AABBs of the deformed hexahedra, ``corner_det (N,8)``,
-    ``inverted (N,) bool``.
+    Attributes: ``voxels``, ``deformation``, ``theta``, ``resolution``, ``topology`` (the
+    :class:`~nif_cl.geometry.topology.VoxelTopology` of ``voxels``, shared: by default
+    ``VoxelTopology.of(voxels)``), from it ``rest_corners ((R+1)^3,3)``, ``corner_ids
+    (N,8)``, ``face_corner_ids (N,12,3) int64``, ``face_neighbors (N,6) int32`` (occupied
+    index across each face or −1; all read-only); and of the pose ``corners ((R+1)^3,3)
+    float64``, ``corners_f32`` (C-contiguous float32 copy for the device), ``lowers/uppers
+    (N,3)`` AABBs of the deformed hexahedra, ``corner_det (N,8)``
+    (:func:`~nif_cl.geometry.topology.corner_dets`), ``inverted (N,) bool``
+    (:func:`~nif_cl.geometry.topology.inverted_mask`).
     """
 
     def __init__(self, voxels, deformation, theta, allow_inverted: bool = False, *,
-                 _topology=None):
+                 topology=None):
         if not hasattr(deformation, "forward") or not hasattr(deformation, "jacobian"):
             raise TypeError("deformation must have forward(x, theta) and jacobian(x, theta)")
         for name in ("resolution", "occupied"):
@@ -146,40 +132,22 @@ class DeformedGrid:
                 raise TypeError(f"voxels must be a VoxelGrid (missing .{name})")
         self.voxels = voxels
         self.deformation = deformation
-        self.resolution = R = int(voxels.resolution)
+        self.resolution = int(voxels.resolution)
         self.allow_inverted = bool(allow_inverted)
-        if _topology is None:
-            _topology = self._build_topology(voxels)
-        (self.rest_corners, self.corner_ids, self.face_corner_ids,
-         self.face_neighbors) = _topology
+        if topology is None:
+            topology = VoxelTopology.of(voxels)
+        elif not isinstance(topology, VoxelTopology) or not topology.matches(voxels):
+            raise ValueError("topology must be the VoxelTopology of these voxels")
+        self.topology = topology
+        self.rest_corners = topology.rest_corners
+        self.corner_ids = topology.corner_ids
+        self.face_corner_ids = topology.face_corner_ids
+        self.face_neighbors = topology.face_neighbors
         if self.n_occupied == 0:
             raise ValueError("the voxel grid has no occupied voxels")
         self._set_pose(theta)
 
     # ----------------------------------------------------------------- construction
-    @staticmethod
-    def _build_topology(voxels):
-        R = int(voxels.resolution)
-        g = np.arange(R + 1, dtype=np.float64) / R
-        rest = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-        occ = np.asarray(voxels.occupied, dtype=np.int64)
-        R1 = R + 1
-        dx, dy, dz = (_LOCAL.T.astype(np.int64))
-        corner_ids = ((occ[:, 0:1] + dx) * R1 + (occ[:, 1:2] + dy)) * R1 + (occ[:, 2:3] + dz)
-        fids = _face_corner_ids(corner_ids)
-        # neighbours across faces
-        index_of = np.asarray(voxels.index_of)
-        nb = np.full((occ.shape[0], 6), -1, dtype=np.int32)
-        for f in range(6):
-            axis, step = f // 2, (-1 if f % 2 == 0 else 1)
-            q = occ.copy()
-            q[:, axis] += step
-            ok = (q[:, axis] >= 0) & (q[:, axis] < R)
-            lin = (q[ok, 0] * R + q[ok, 1]) * R + q[ok, 2]
-            nb[ok, f] = index_of[lin]
-        rest.setflags(write=False)
-        return rest, corner_ids, fids, nb
-
     def _deform(self, theta):
         X = np.asarray(self.deformation.forward(self.rest_corners, theta), dtype=np.float64)
         if X.shape != self.rest_corners.shape:
@@ -198,8 +166,8 @@ class DeformedGrid:
         X = self._deform(th)
         C = X[self.corner_ids]  # (N,8,3)
         lowers, uppers = C.min(axis=1), C.max(axis=1)
-        det = self._corner_dets(C)
-        inv = (det <= 0).any(axis=1)
+        det = corner_dets(C, self.resolution)
+        inv = inverted_mask(det)
         if inv.any() and not self.allow_inverted:
             occ_idx = np.flatnonzero(inv)
             raise InvertedVoxelsError(inv.sum(), np.asarray(self.voxels.occupied)[occ_idx],
@@ -211,29 +179,12 @@ class DeformedGrid:
         self.corner_det = det
         self.inverted = inv
 
-    def _corner_dets(self, C):
-        """``(N,8)`` det of ``R * [e_u e_v e_w]`` at each corner (edges leaving it)."""
-        R = self.resolution
-        dets = np.empty(C.shape[:2], dtype=np.float64)
-        for c in range(8):
-            cols = []
-            for a in range(3):
-                bit = 1 << a
-                if c & bit:
-                    cols.append(C[:, c] - C[:, c ^ bit])
-                else:
-                    cols.append(C[:, c ^ bit] - C[:, c])
-            J = np.stack(cols, axis=-1) * R
-            dets[:, c] = np.linalg.det(J)
-        return dets
-
     # ----------------------------------------------------------------- poses
     def with_pose(self, theta, allow_inverted=None) -> "DeformedGrid":
-        """A new grid at pose ``theta`` sharing this grid's voxels and topology arrays."""
+        """A new grid at pose ``theta`` sharing this grid's voxels and topology."""
         return DeformedGrid(self.voxels, self.deformation, theta,
                             self.allow_inverted if allow_inverted is None else allow_inverted,
-                            _topology=(self.rest_corners, self.corner_ids,
-                                       self.face_corner_ids, self.face_neighbors))
+                            topology=self.topology)
 
     def refit(self, theta) -> "DeformedGrid":
         """Move this grid to pose ``theta`` in place (same voxels); returns ``self``.

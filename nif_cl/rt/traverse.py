@@ -67,8 +67,11 @@ import pyopencl as cl
 import pyopencl.array as cla
 
 from .. import runtime
-from .bvh import Bvh, prepare_rays
+from .bvh import Bvh
+from .rays import prepare_rays
 from ..geometry.grid import InvertedVoxelsError
+# corner_dets is re-exported here (it lived in this module before nif_cl.geometry.topology)
+from ..geometry.topology import VoxelTopology, corner_dets, inverted_mask  # noqa: F401
 from ..reference import traverse as ref
 
 __all__ = ["Traverser", "Segments", "STATUS_OVERFLOW", "STATUS_GUARD", "STATUS_STACK"]
@@ -76,49 +79,6 @@ __all__ = ["Traverser", "Segments", "STATUS_OVERFLOW", "STATUS_GUARD", "STATUS_S
 STATUS_OVERFLOW = ref.STATUS_OVERFLOW
 STATUS_GUARD = ref.STATUS_GUARD
 STATUS_STACK = ref.STATUS_STACK
-
-
-def _topology(voxels):
-    """Compact corner table, neighbours and rest data of a VoxelGrid's occupied voxels."""
-    R = int(voxels.resolution)
-    occ = np.asarray(voxels.occupied, dtype=np.int64)
-    N = occ.shape[0]
-    if N == 0:
-        raise ValueError("the voxel grid has no occupied voxels: nothing to traverse")
-    gids = voxels.voxel_corner_ids()  # (N,8) global corner ids, local order c = dx+2dy+4dz
-    used, inv = np.unique(gids, return_inverse=True)
-    cids = inv.reshape(N, 8).astype(np.int32)
-    R1 = R + 1
-    ijk = np.stack([used // (R1 * R1), (used // R1) % R1, used % R1], axis=1)
-    rest = ijk.astype(np.float64) / R
-    index_of = np.asarray(voxels.index_of)
-    nbr = np.full((N, 6), -1, dtype=np.int32)
-    for f in range(6):
-        axis, step = f // 2, (-1 if f % 2 == 0 else 1)
-        q = occ.copy()
-        q[:, axis] += step
-        ok = (q[:, axis] >= 0) & (q[:, axis] < R)
-        nbr[ok, f] = index_of[(q[ok, 0] * R + q[ok, 1]) * R + q[ok, 2]]
-    occ4 = np.zeros((N, 4), dtype=np.int32)
-    occ4[:, :3] = occ
-    return used, cids, rest, nbr, occ4, gids
-
-
-def corner_dets(C8, R):
-    """``(..., 8)`` determinants of ``R·[e_u e_v e_w]`` at each local corner of voxels with
-    corners ``C8 (..., 8, 3)`` (the edges leaving the corner; DeformedGrid.corner_det)."""
-    # closed-form 3x3 determinant u . (v x w), vectorized over every voxel and corner at once
-    # (np.linalg.det on millions of 3x3 blocks was 90 % of set_pose at R = 128); the same
-    # value up to rounding.  The edge along axis a at corner c is hi - lo of the corner pair
-    # {c, c ^ 2^a}, whichever of the two c is.
-    C8 = np.asarray(C8, dtype=np.float64)
-    X = np.moveaxis(C8, -1, 0).reshape((3,) + C8.shape[:-2] + (2, 2, 2)) * R  # [.., dz, dy, dx]
-    u = X[..., :, :, 1:] - X[..., :, :, :1]      # broadcast over dx: (3, ..., 2, 2, 1)
-    v = X[..., :, 1:, :] - X[..., :, :1, :]
-    w = X[..., 1:, :, :] - X[..., :1, :, :]
-    det = (u[0] * (v[1] * w[2] - v[2] * w[1]) - v[0] * (u[1] * w[2] - u[2] * w[1])
-           + w[0] * (u[1] * v[2] - u[2] * v[1]))
-    return det.reshape(C8.shape[:-2] + (8,))
 
 
 class Segments:
@@ -227,6 +187,11 @@ class Segments:
 class Traverser:
     """Traversal of deformed-space rays through the occupied voxels of ``voxels``.
 
+    ``voxels`` is a :class:`~nif_cl.geometry.voxelize.VoxelGrid` (its topology is
+    ``VoxelTopology.of(voxels)``, the one its DeformedGrids share) or a
+    :class:`~nif_cl.geometry.grid.DeformedGrid` (its voxels and topology; the poses are
+    still set with ``set_pose``/``set_poses``/``set_grids``).
+
     ``max_segments`` (default 32) slots per ray, ``max_steps`` (default ``16 R + 64``) step
     guard, ``allow_inverted`` (default False: poses with inverted voxels raise; True: those
     voxels are empty for that pose), ``eps_rel`` the relative tolerance of the rules (default
@@ -241,6 +206,11 @@ class Traverser:
     def __init__(self, voxels, queue=None, *, max_segments=32, max_steps=None,
                  allow_inverted=False, eps_rel=ref.EPS_REL, local_size=64, tree="rebuild",
                  bvh_width=4):
+        topology = None
+        if isinstance(getattr(voxels, "topology", None), VoxelTopology) and \
+                hasattr(voxels, "voxels"):
+            # a DeformedGrid: its voxels and its topology (poses still come from set_*)
+            topology, voxels = voxels.topology, voxels.voxels
         for name in ("resolution", "occupied", "index_of"):
             if not hasattr(voxels, name):
                 raise TypeError(f"voxels must be a VoxelGrid (missing .{name})")
@@ -260,10 +230,17 @@ class Traverser:
         self.eps_rel = float(eps_rel)
         if not (0.0 < self.eps_rel < 1e-2):
             raise ValueError(f"eps_rel must be in (0, 0.01), got {eps_rel}")
-        (self._used, self.cids, self.rest_corners, self.face_neighbors, self._occ4,
-         self._gids) = _topology(voxels)
-        self.n_occupied = N = self.cids.shape[0]
-        self.n_corners = self.rest_corners.shape[0]
+        #: the :class:`~nif_cl.geometry.topology.VoxelTopology` of the voxels (shared with
+        #: their DeformedGrids); ``cids``, ``rest_corners`` (the compact table's
+        #: ``used_rest_corners``) and ``face_neighbors`` are its arrays
+        self.topology = topo = VoxelTopology.of(voxels) if topology is None else topology
+        if topo.n_occupied == 0:
+            raise ValueError("the voxel grid has no occupied voxels: nothing to traverse")
+        self.cids = topo.cids
+        self.rest_corners = topo.used_rest_corners
+        self.face_neighbors = topo.face_neighbors
+        self.n_occupied = N = topo.n_occupied
+        self.n_corners = topo.n_corners
         q = self.queue
         if bvh_width not in (2, 4):
             raise ValueError(f"bvh_width must be 2 or 4, got {bvh_width!r}")
@@ -285,7 +262,7 @@ class Traverser:
         self.local_size = int(max(1, min(int(local_size), kmax, info.max_work_group_size)))
         self._d_cids = cla.to_device(q, np.ascontiguousarray(self.cids.ravel()))
         self._d_nbr = cla.to_device(q, np.ascontiguousarray(self.face_neighbors.ravel()))
-        self._d_occ = cla.to_device(q, np.ascontiguousarray(self._occ4.ravel()))
+        self._d_occ = cla.to_device(q, np.ascontiguousarray(topo.occ4.ravel()))
         lo, hi = voxels.rest_bounds()
         t0 = time.perf_counter()
         self.bvh = Bvh.build(np.asarray(lo, np.float32), np.asarray(hi, np.float32), queue=q)
@@ -349,12 +326,14 @@ class Traverser:
             grids = [grids]
         X = []
         th = []
+        topo = self.topology
         for g in grids:
-            if int(g.resolution) != self.resolution or g.n_occupied != self.n_occupied or \
-                    not np.array_equal(np.asarray(g.corner_ids), self._gids):
+            if getattr(g, "topology", None) is not topo and (
+                    int(g.resolution) != self.resolution or g.n_occupied != self.n_occupied or
+                    not np.array_equal(np.asarray(g.corner_ids), topo.corner_ids)):
                 raise ValueError("set_grids: the grid is not a deformation of this Traverser's "
                                  "voxels")
-            X.append(np.asarray(g.corners_f32)[self._used])
+            X.append(np.asarray(g.corners_f32)[topo.used_corner_ids])
             th.append(np.asarray(g.theta, dtype=np.float64))
         self._set_corners(np.stack(X).astype(np.float64), np.stack(th), exact32=np.stack(X))
         return self
@@ -369,9 +348,8 @@ class Traverser:
         C32 = exact32 if exact32 is not None else X.astype(np.float32)
         if not np.isfinite(C32).all() or np.abs(C32).max() > 1e30:
             raise ValueError("deformed corners beyond float32 range")
-        C8 = X[:, self.cids]  # (B,N,8,3)
-        det = corner_dets(C8, self.resolution)
-        inv = (det <= 0).any(axis=2)
+        det = self.topology.corner_dets(X)  # (B,N,8)
+        inv = inverted_mask(det)
         if inv.any() and not self.allow_inverted:
             b = int(np.flatnonzero(inv.any(axis=1))[0])
             idx = np.flatnonzero(inv[b])

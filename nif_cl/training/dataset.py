@@ -524,7 +524,7 @@ def sample_poses(deformation, n, rng, traverser=None, max_redraws=1000):
     """``(n, P)`` poses drawn uniformly from the family's box, redrawing any pose with
     inverted voxels (trilinear corner determinant <= 0) on ``traverser``'s grid when one is
     given.  Returns ``(poses, n_redrawn)``."""
-    from ..rt.traverse import corner_dets
+    from ..geometry.topology import corner_dets, inverted_mask
 
     out = []
     redrawn = 0
@@ -536,7 +536,7 @@ def sample_poses(deformation, n, rng, traverser=None, max_redraws=1000):
         X = np.asarray(deformation.forward(traverser.rest_corners, th)).reshape(
             th.shape[0], -1, 3)
         det = corner_dets(X[:, traverser.cids], traverser.resolution)
-        ok = ~(det <= 0).any(axis=(1, 2))
+        ok = ~inverted_mask(det).any(axis=1)
         out.extend(th[ok])
         redrawn += int((~ok).sum())
         if redrawn > max_redraws:
