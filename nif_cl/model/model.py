@@ -77,6 +77,7 @@ import numpy as np
 import pyopencl as cl
 
 from .. import runtime
+from ..config import Config
 from ..geometry.deform import deformation_from_json
 from ..nn.encoding import EncodingConfig
 from ..nn.field import FieldConfig, NeuralField
@@ -118,7 +119,7 @@ def _is_int(v):
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(Config):
     """Model configuration.
 
     resolution:          voxel resolution ``R`` (default 32).
@@ -133,6 +134,9 @@ class ModelConfig:
     max_segments:        segment slots per ray of the model's :class:`Traverser`
                          (``traverser()``, rounded up to a multiple of ``K``; default 32);
                          the query engine walks rays window by window and needs no slots.
+
+    Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``field`` nests as the
+    FieldConfig's dict).
     """
 
     resolution: int = 32
@@ -188,30 +192,6 @@ class ModelConfig:
                                       n_materials=int(n_materials))
             f = dataclasses.replace(f, network=net)
         return f
-
-    def to_dict(self) -> dict:
-        return {"resolution": self.resolution, "segments_per_query": self.segments_per_query,
-                "distance_space": self.distance_space, "normal_space": self.normal_space,
-                "field": self.field.to_dict(), "static_pose": self.static_pose,
-                "preset": self.preset, "max_segments": self.max_segments}
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d) -> "ModelConfig":
-        d = dict(d)
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown ModelConfig field(s) {bad}; known: {sorted(names)}")
-        if "field" in d:
-            d["field"] = FieldConfig.from_dict(d["field"])
-        return cls(**d)
-
-    @classmethod
-    def from_json(cls, s) -> "ModelConfig":
-        return cls.from_dict(json.loads(s) if isinstance(s, (str, bytes)) else s)
 
 
 def preset(name: str, **overrides) -> ModelConfig:

@@ -48,6 +48,7 @@ import pyopencl as cl
 import pyopencl.array as cla
 
 from .. import runtime
+from ..nn.loss import N_HEAD_COLUMNS, OUTPUT_COLUMNS
 from ..rt.rays import prepare_rays
 from ..rt.traverse import STATUS_GUARD, STATUS_STACK
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
@@ -121,11 +122,17 @@ class QueryEngine:
         self.last_stats = {}
 
     # ------------------------------------------------------------------ pool
+    def _n_out(self) -> int:
+        """Columns of a row of the ``net`` buffer: the network's whole output row on the
+        device path, its head columns alone (no material logits: the oracle writes the
+        material id) on the host path."""
+        return int(self.field.network_config.n_out) if self._device_net else N_HEAD_COLUMNS
+
     def row_bytes(self) -> int:
         """Pooled bytes per ray (the buffers of :meth:`_pool`)."""
         K, rb = self.K, np.dtype(self.real).itemsize
         n_in = int(self.field.n_in) if self._device_net else 1
-        n_out = int(self.field.network_config.n_out) if self._device_net else 8
+        n_out = self._n_out()
         net_real = 0 if self._device_net else 4 * rb
         return (24 + 8 + 2 * rb + 8 + 40 + 4 + K * 36 + 4 + K * 24 + K * 3
                 + 4 * n_in + 4 * n_out + 4 + net_real + 1 + rb + 3 * rb + 12 + 4)
@@ -144,7 +151,7 @@ class QueryEngine:
         q, K, R = self.queue, self.K, self.real
         f = self.field
         n_in = int(f.n_in) if self._device_net else 1
-        n_out = int(f.network_config.n_out) if self._device_net else 8
+        n_out = self._n_out()
         mk = lambda size, dt: cla.empty(q, max(int(size), 1), dt)   # noqa: E731
         self._b = {
             "o": mk(3 * cap, np.float32), "d": mk(3 * cap, np.float32),
@@ -237,7 +244,7 @@ class QueryEngine:
         rows, nxt = b["rows"], b["rows2"]
         N, Rres = tr.n_occupied, tr.resolution
         f = self.field
-        n_out = int(f.network_config.n_out) if self._device_net else 8
+        n_out = self._n_out()
         cnt = self._counters_host
         m = n
         while m > 0:
@@ -330,14 +337,16 @@ class QueryEngine:
         pv = b["point_valid"][:m * 2 * K].get(queue=q).reshape(m, 2 * K)
         fl = b["flags"][:m * K].get(queue=q).reshape(m, K)
         r = self.field.infer(pts, pv, fl)
+        col = OUTPUT_COLUMNS
         z = np.zeros((m, n_out), np.float32)
-        z[:, 0] = r["hit_probability"]
-        z[:, 1] = r["distance"]
-        z[:, 2:5] = r["normal"]
-        z[:, 5:8] = r["albedo"]
+        z[:, col["occlusion"]] = r["hit_probability"]
+        z[:, col["distance"]] = r["distance"]
+        z[:, col["normal"]] = r["normal"]
+        z[:, col["albedo"]] = r["albedo"]
         cl.enqueue_copy(q, b["net"].data, z, is_blocking=True)
         # the oracle's distance and normal at its own precision (up to float64 on an fp64
-        # device), as the host path used them
+        # device), as the host path used them: query.cl's own "net_real" rows
+        # [distance, nx, ny, nz], not network output columns
         zr = np.empty((m, 4), self.real)
         zr[:, 0] = r["distance"]
         zr[:, 1:4] = r["normal"]

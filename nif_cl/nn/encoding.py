@@ -65,13 +65,13 @@ argument after the ``(v+1)/2`` remap.
 """
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
 from .. import runtime
+from ..config import Config
 from .params import as_buffer
 
 __all__ = [
@@ -116,7 +116,7 @@ class LevelInfo:
 
 
 @dataclass(frozen=True)
-class EncodingConfig:
+class EncodingConfig(Config):
     """Configuration of ψ = φ∘γ.  Defaults are the paper's (§3.2): F=3, L=2, N0=64, Fdim=3.
 
     Fields (defaults):
@@ -131,7 +131,11 @@ class EncodingConfig:
         log2_hashmap_size (16): ``T = 2^log2_hashmap_size`` entries per hashed level.
         init_scale (1e-4): tables start uniform in ``±init_scale`` (tcnn).
         grad_mode ("auto"): ``"auto" | "atomic" | "private"`` (module docstring).
+
+    Dicts and JSON: :class:`nif_cl.config.Config`, tagged ``"otype": "PEHashGrid"``.
     """
+
+    TYPE = "PEHashGrid"
 
     n_frequencies: int = 3
     freq_scale: float = math.pi
@@ -225,31 +229,6 @@ class EncodingConfig:
     @property
     def n_params(self) -> int:
         return self.n_entries * self.n_features_per_level
-
-    # -------------------------------------------------------------- JSON
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["otype"] = "PEHashGrid"
-        return d
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict())
-
-    @classmethod
-    def from_dict(cls, d) -> "EncodingConfig":
-        d = dict(d)
-        ot = d.pop("otype", "PEHashGrid")
-        if ot != "PEHashGrid":
-            raise ValueError(f"not an encoding config (otype {ot!r})")
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown EncodingConfig field(s) {bad}; known: {sorted(names)}")
-        return cls(**d)
-
-    @classmethod
-    def from_json(cls, s) -> "EncodingConfig":
-        return cls.from_dict(json.loads(s) if isinstance(s, (str, bytes)) else s)
 
     def defines(self) -> dict:
         lv = self.levels

@@ -66,15 +66,15 @@ batch is one step (the loss is a batch mean, so it is not chunked).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .. import runtime
+from ..config import Config
 from .encoding import Encoding, EncodingConfig
-from .loss import LOSS_OUT_SIZE, Loss, LossConfig, LossTerms, check_targets
+from .loss import LOSS_OUT_SIZE, Loss, LossConfig, LossTerms, check_targets, output_columns
 from .network import Network, NetworkConfig
 from .optim import Adam, OptimizerConfig
 from .params import ParameterLayout, allocate_parameters
@@ -93,7 +93,7 @@ def _is_int(v) -> bool:
 
 
 @dataclass(frozen=True)
-class FieldConfig:
+class FieldConfig(Config):
     """Configuration of a :class:`NeuralField`.
 
     encoding:     :class:`~nif_cl.nn.encoding.EncodingConfig` (paper defaults).
@@ -105,7 +105,12 @@ class FieldConfig:
     n_points:     encoder points per sample (``2K`` for a window of ``K`` segments; >= 1).
     n_flags:      extra 0/1 input columns (the ``K`` segment-validity flags; >= 0).
     width, hidden_layers, n_materials: used only when ``network`` is None.
+
+    Dicts and JSON: :class:`nif_cl.config.Config`, tagged ``"otype": "NeuralField"``; the
+    four component configs nest as their own dicts (``network`` may be None).
     """
+
+    TYPE = "NeuralField"
 
     encoding: EncodingConfig = field(default_factory=EncodingConfig)
     network: NetworkConfig | None = None
@@ -157,49 +162,6 @@ class FieldConfig:
                              f"gives {self.n_points}·{self.encoding.n_features_per_point} + "
                              f"{self.n_flags} flags = {self.n_in} input columns")
         return self.network
-
-    # -------------------------------------------------------------- JSON
-    def to_dict(self) -> dict:
-        return {
-            "otype": "NeuralField",
-            "encoding": self.encoding.to_dict(),
-            "network": None if self.network is None else self.network.to_dict(),
-            "loss": self.loss.to_dict(),
-            "optimizer": self.optimizer.to_dict(),
-            "n_points": self.n_points,
-            "n_flags": self.n_flags,
-            "width": self.width,
-            "hidden_layers": self.hidden_layers,
-            "n_materials": self.n_materials,
-        }
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d) -> "FieldConfig":
-        d = dict(d)
-        ot = d.pop("otype", "NeuralField")
-        if ot != "NeuralField":
-            raise ValueError(f"not a NeuralField config (otype {ot!r})")
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown FieldConfig field(s) {bad}; known: {sorted(names)}")
-        kw = dict(d)
-        if "encoding" in kw:
-            kw["encoding"] = EncodingConfig.from_dict(kw["encoding"])
-        if kw.get("network") is not None:
-            kw["network"] = NetworkConfig.from_json(dict(kw["network"]))
-        if "loss" in kw:
-            kw["loss"] = LossConfig.from_json(dict(kw["loss"]))
-        if "optimizer" in kw:
-            kw["optimizer"] = OptimizerConfig.from_dict(kw["optimizer"])
-        return cls(**kw)
-
-    @classmethod
-    def from_json(cls, s) -> "FieldConfig":
-        return cls.from_dict(json.loads(s) if isinstance(s, (str, bytes)) else s)
 
 
 @dataclass(frozen=True)
@@ -516,17 +478,18 @@ class NeuralField:
             if bad:
                 raise FloatingPointError(f"{bad} samples gave non-finite network inputs "
                                          "(are the parameters finite?)")
-        prob = out[:, 0].astype(np.float64)
+        col = output_columns(m)
+        prob = out[:, col["occlusion"]].astype(np.float64)
         with np.errstate(divide="ignore"):
             logit = np.log(prob) - np.log1p(-prob)
         logit = np.clip(logit, *LOGIT_RANGE)
         return {
             "occlusion": logit.astype(np.float32),
-            "hit_probability": out[:, 0].copy(),
-            "distance": out[:, 1].copy(),
-            "normal": out[:, 2:5].copy(),
-            "albedo": out[:, 5:8].copy(),
-            "material_logits": out[:, 8:8 + m].copy(),
+            "hit_probability": out[:, col["occlusion"]].copy(),
+            "distance": out[:, col["distance"]].copy(),
+            "normal": out[:, col["normal"]].copy(),
+            "albedo": out[:, col["albedo"]].copy(),
+            "material_logits": out[:, col["material"]].copy(),
             "material": mat,
         }
 

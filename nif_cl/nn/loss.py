@@ -65,12 +65,13 @@ the total, so the buffer can be passed where "the loss value as a device scalar"
 """
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
+
+from ..config import Config
 
 __all__ = [
     "TASKS",
@@ -78,6 +79,10 @@ __all__ = [
     "REGRESSION",
     "TARGET_COLUMNS",
     "N_TARGET_COLUMNS",
+    "OUTPUT_COLUMNS",
+    "N_HEAD_COLUMNS",
+    "output_columns",
+    "n_output_columns",
     "LOSS_OUT",
     "LOSS_OUT_SIZE",
     "ParamBlock",
@@ -93,6 +98,39 @@ CLASSIFICATION = ("occlusion", "material")
 REGRESSION = ("distance", "normal", "albedo")
 TARGET_COLUMNS = ("hit", "distance", "nx", "ny", "nz", "r", "g", "b")
 N_TARGET_COLUMNS = len(TARGET_COLUMNS)
+
+#: The network's output row, one head per task in TASKS order: the raw ``z_out`` the loss
+#: reads and the inference kernel's ``outputs`` (after the head activations, see
+#: :mod:`nif_cl.nn.network`) share these columns.  name -> column index for a one-column
+#: head (so ``out[:, OUTPUT_COLUMNS["distance"]]`` is an ``(N,)`` array) or slice.  The
+#: material logits are the last ``n_materials`` columns, open-ended here;
+#: :func:`output_columns` gives the table with their closed slice and
+#: :func:`n_output_columns` the row width ``N_HEAD_COLUMNS + n_materials``.  The kernels
+#: (``cl/mlp.cl``, ``cl/query.cl``) use the same offsets written out (``N_OUT = 8 + MLP_M``;
+#: only ``MLP_M`` is a define), so this table must not change without them.
+OUTPUT_COLUMNS = {
+    "occlusion": 0,              # logit; p(hit) = sigmoid after inference
+    "distance": 1,               # raw; relu(z) or max_distance·sigmoid(z) after inference
+    "normal": slice(2, 5),       # raw xyz; unit vector after inference
+    "albedo": slice(5, 8),       # raw; sigmoid RGB after inference
+    "material": slice(8, None),  # the n_materials raw logits
+}
+#: Output columns before the material logits (8).
+N_HEAD_COLUMNS = OUTPUT_COLUMNS["material"].start
+assert tuple(OUTPUT_COLUMNS) == TASKS
+
+
+def n_output_columns(n_materials: int) -> int:
+    """Width of the network's output row: ``N_HEAD_COLUMNS + n_materials``."""
+    return N_HEAD_COLUMNS + int(n_materials)
+
+
+def output_columns(n_materials: int) -> dict:
+    """:data:`OUTPUT_COLUMNS` with the material logits' slice closed at
+    ``n_output_columns(n_materials)``."""
+    cols = dict(OUTPUT_COLUMNS)
+    cols["material"] = slice(N_HEAD_COLUMNS, n_output_columns(n_materials))
+    return cols
 
 #: Index of every entry of the loss buffer written by the training step.
 LOSS_OUT = {
@@ -141,7 +179,7 @@ def _finite_float(name, v):
 
 
 @dataclass(frozen=True)
-class LossConfig:
+class LossConfig(Config):
     """Multi-task loss configuration (defaults = the paper's ``proposed`` loss).
 
     weighting:      ``"uncertainty"`` (learned ``s_i``) or ``"fixed"`` (LSNIF baseline).
@@ -152,6 +190,8 @@ class LossConfig:
                     loss smooth and finite at ``n = 0``).
     fixed_weights:  ``lambda_i`` for ``weighting="fixed"``, in TASKS order (default 1s).
     init_log_vars:  initial ``s_i`` (default 0, i.e. ``sigma_i = 1``).
+
+    Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; the two tuples as lists).
     """
 
     weighting: str = "uncertainty"
@@ -196,27 +236,6 @@ class LossConfig:
     def baseline(cls) -> "LossConfig":
         """LSNIF's loss: fixed equal weights (pair with a sigmoid distance head)."""
         return cls(weighting="fixed")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["fixed_weights"] = list(self.fixed_weights)
-        d["init_log_vars"] = list(self.init_log_vars)
-        return d
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, s) -> "LossConfig":
-        """From :meth:`to_json`'s string (or the dict); unknown keys raise ValueError."""
-        d = json.loads(s) if isinstance(s, (str, bytes)) else dict(s)
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown LossConfig keys: {sorted(unknown)}")
-        for k in ("fixed_weights", "init_log_vars"):
-            if k in d and not np.isscalar(d[k]):
-                d[k] = tuple(d[k])
-        return cls(**d)
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,8 @@ with: :mod:`nif_cl.nn.loss`.
 Network (``NetworkConfig``): ``n_in -> W -> ... -> W -> n_out`` with ``H`` hidden layers of
 width ``W`` (ReLU), e.g. ``42 -> 64 -> 64 -> 64 -> 12`` is ``n_in=42, width=64,
 hidden_layers=3, n_materials=4``.  ``H + 1`` weight matrices.  The last layer has no
-activation; its ``n_out = 8 + M`` raw outputs are, in this order:
+activation; its ``n_out = 8 + M`` raw outputs are, in this order (the table is
+:data:`nif_cl.nn.loss.OUTPUT_COLUMNS`; host code slices outputs with it):
 
 ====  =====================  =========================================================
 col   head                   activation
@@ -50,9 +51,8 @@ and the training step writes ``d_inputs (N, d_stride)``'s first ``n_in`` columns
 """
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -60,7 +60,9 @@ import pyopencl as cl
 import pyopencl.array as cla
 
 from .. import runtime
-from .loss import LOSS_OUT_SIZE, N_TARGET_COLUMNS, Loss, LossConfig, ParamBlock
+from ..config import Config
+from .loss import (LOSS_OUT_SIZE, N_TARGET_COLUMNS, OUTPUT_COLUMNS, Loss, LossConfig, ParamBlock,
+                   n_output_columns)
 
 __all__ = ["NetworkConfig", "Network", "InferenceResult", "SUPPORTED_WIDTHS", "default_rows"]
 
@@ -80,7 +82,7 @@ def _int_field(name, v, lo, hi=None):
 
 
 @dataclass(frozen=True)
-class NetworkConfig:
+class NetworkConfig(Config):
     """Fully fused MLP configuration.
 
     n_in:                input columns read from the input matrix (default 42).
@@ -91,6 +93,8 @@ class NetworkConfig:
     max_distance:        scale of the sigmoid distance head and of the ``"mse"`` distance
                          loss (default ``sqrt(3)``).
     bias:                biases on every layer (default False, as tiny-cuda-nn).
+
+    Dicts and JSON: :class:`nif_cl.config.Config` (no type tag).
     """
 
     n_in: int = 42
@@ -127,28 +131,14 @@ class NetworkConfig:
 
     @property
     def n_out(self) -> int:
-        return 8 + self.n_materials
+        """Output columns: ``8 + n_materials`` (:data:`nif_cl.nn.loss.OUTPUT_COLUMNS`)."""
+        return n_output_columns(self.n_materials)
 
     @classmethod
     def baseline(cls, **kw) -> "NetworkConfig":
         """LSNIF's heads: a sigmoid distance normalized by ``max_distance``."""
         kw.setdefault("distance_activation", "sigmoid")
         return cls(**kw)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, s) -> "NetworkConfig":
-        """From :meth:`to_json`'s string (or the dict); unknown keys raise ValueError."""
-        d = json.loads(s) if isinstance(s, (str, bytes)) else dict(s)
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown NetworkConfig keys: {sorted(unknown)}")
-        return cls(**d)
 
     def defines(self) -> dict:
         """``-D`` defines of ``cl/mlp.cl`` for this network."""
@@ -330,7 +320,8 @@ class Network:
             bound = math.sqrt((3.0 if last else 6.0) / fan_in)
             out[o:o + shp[0] * shp[1]] = rng.uniform(-bound, bound, shp[0] * shp[1])
         if self.config.distance_activation == "relu":
-            o = lay.w_offsets[-1] + 1 * lay.width  # stored (n_out, W): row 1 is the distance head
+            # stored (n_out, W): the distance head's row of the output layer
+            o = lay.w_offsets[-1] + OUTPUT_COLUMNS["distance"] * lay.width
             out[o:o + lay.width] = np.abs(out[o:o + lay.width])
         return out
 

@@ -29,13 +29,13 @@ log-variances; see :mod:`nif_cl.nn.params`).  Choices (tiny-cuda-nn defaults whe
 """
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
 from .. import runtime
+from ..config import Config
 from .params import ParameterLayout, ParameterStore, as_buffer
 
 __all__ = ["OptimizerConfig", "Adam", "SCHEDULES"]
@@ -52,7 +52,7 @@ def _int(v) -> bool:
 
 
 @dataclass(frozen=True)
-class OptimizerConfig:
+class OptimizerConfig(Config):
     """Adam configuration (defaults in the module docstring).
 
     Fields: ``learning_rate`` (1e-2), ``beta1`` (0.9), ``beta2`` (0.99), ``epsilon`` (1e-15),
@@ -61,8 +61,11 @@ class OptimizerConfig:
     (10000), ``decay_start`` (0), ``warmup_steps`` (0), ``total_steps`` (0; cosine needs it
     > ``warmup_steps``), ``min_lr_factor`` (0.0).  Numbers may be Python or numpy scalars;
     they are stored as Python ``float`` (float fields) and ``int`` (integer fields), so
-    :meth:`to_json` always works.
+    :meth:`to_json` always works.  Dicts and JSON: :class:`nif_cl.config.Config`, tagged
+    ``"otype": "Adam"``.
     """
+
+    TYPE = "Adam"
 
     learning_rate: float = 1e-2
     beta1: float = 0.9
@@ -132,33 +135,6 @@ class OptimizerConfig:
         if self.warmup_steps > 0:
             lr *= min(1.0, (k + 1) / self.warmup_steps)
         return lr
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["weight_decay_groups"] = list(self.weight_decay_groups)
-        d["otype"] = "Adam"
-        return d
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict())
-
-    @classmethod
-    def from_dict(cls, d) -> "OptimizerConfig":
-        d = dict(d)
-        ot = d.pop("otype", "Adam")
-        if ot != "Adam":
-            raise ValueError(f"not an Adam optimizer config (otype {ot!r})")
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown OptimizerConfig field(s) {bad}; known: {sorted(names)}")
-        if "weight_decay_groups" in d and isinstance(d["weight_decay_groups"], list):
-            d["weight_decay_groups"] = tuple(d["weight_decay_groups"])
-        return cls(**d)
-
-    @classmethod
-    def from_json(cls, s) -> "OptimizerConfig":
-        return cls.from_dict(json.loads(s) if isinstance(s, (str, bytes)) else s)
 
 
 class Adam:

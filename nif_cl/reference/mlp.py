@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..nn.loss import OUTPUT_COLUMNS
 from . import loss as ref_loss
 
 __all__ = [
@@ -135,23 +136,25 @@ def _sigmoid(z):
 def heads(z_out, cfg):
     """Head activations, as the inference kernel writes them.
 
-    Columns: 0 occlusion probability ``sigmoid(z0)``; 1 distance (``relu(z1)``, or
+    Columns (:data:`nif_cl.nn.loss.OUTPUT_COLUMNS`): 0 occlusion probability
+    ``sigmoid(z0)``; 1 distance (``relu(z1)``, or
     ``max_distance * sigmoid(z1)``); 2-4 normal ``n / |n|`` (a zero vector stays zero:
     ``n * rsqrt(max(|n|^2, 1e-20))``); 5-7 albedo ``sigmoid``; 8.. the raw material logits.
     Also returns the material argmax (first maximum) as int32.
     """
+    c = OUTPUT_COLUMNS
     z = np.asarray(z_out, dtype=np.float64)
     out = np.empty_like(z)
-    out[:, 0] = _sigmoid(z[:, 0])
+    out[:, c["occlusion"]] = _sigmoid(z[:, c["occlusion"]])
     if cfg.distance_activation == "relu":
-        out[:, 1] = np.maximum(z[:, 1], 0.0)
+        out[:, c["distance"]] = np.maximum(z[:, c["distance"]], 0.0)
     else:
-        out[:, 1] = cfg.max_distance * _sigmoid(z[:, 1])
-    n = z[:, 2:5]
-    out[:, 2:5] = n / np.sqrt(np.maximum((n * n).sum(1), 1e-20))[:, None]
-    out[:, 5:8] = _sigmoid(z[:, 5:8])
-    out[:, 8:] = z[:, 8:]
-    mat = np.argmax(z[:, 8:], axis=1).astype(np.int32)
+        out[:, c["distance"]] = cfg.max_distance * _sigmoid(z[:, c["distance"]])
+    n = z[:, c["normal"]]
+    out[:, c["normal"]] = n / np.sqrt(np.maximum((n * n).sum(1), 1e-20))[:, None]
+    out[:, c["albedo"]] = _sigmoid(z[:, c["albedo"]])
+    out[:, c["material"]] = z[:, c["material"]]
+    mat = np.argmax(z[:, c["material"]], axis=1).astype(np.int32)
     return out, mat
 
 

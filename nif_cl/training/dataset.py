@@ -53,12 +53,12 @@ fit.  Everything is seeded by the ``rng`` passed in.
 """
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
+from ..config import Config
 from ..rt.ground_truth import GroundTruth
 from ..rt.traverse import Traverser
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES, Windows, enumerate_windows
@@ -76,7 +76,7 @@ class MemoryBudgetError(ValueError):
 
 
 @dataclass(frozen=True)
-class DatasetConfig:
+class DatasetConfig(Config):
     """Training-data configuration (module docstring).
 
     outside_fraction / secondary_fraction / interior_fraction: ray kind mix (sum 1).
@@ -93,6 +93,8 @@ class DatasetConfig:
     max_segments:     traversal slots per ray (rounded up to a multiple of K; default 32).
     sphere_scale:     outside-in origin sphere radius / half the bounds diagonal (1.2).
     secondary_tmin_voxels: tmin of secondary rays in voxels (0.05).
+
+    Dicts and JSON: :class:`nif_cl.config.Config` (no type tag).
     """
 
     outside_fraction: float = 0.6
@@ -136,25 +138,6 @@ class DatasetConfig:
     @property
     def fractions(self) -> tuple:
         return (self.outside_fraction, self.secondary_fraction, self.interior_fraction)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d) -> "DatasetConfig":
-        d = dict(d)
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown DatasetConfig field(s) {bad}; known: {sorted(names)}")
-        return cls(**d)
-
-    @classmethod
-    def from_json(cls, s) -> "DatasetConfig":
-        return cls.from_dict(json.loads(s) if isinstance(s, (str, bytes)) else s)
 
 
 class Samples:

@@ -53,6 +53,7 @@ import numpy as np
 
 from ..evaluation import metrics
 from .. import runtime
+from ..config import Config
 from .dataset import (DatasetConfig, SampleGenerator, deformed_bounds, kind_counts,
                       linearized_first_hit, sample_poses, sample_rays)
 from ..rt.ground_truth import GroundTruth
@@ -91,11 +92,13 @@ class TrainingDivergedError(RuntimeError):
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Config):
     """Trainer configuration (module docstring).  Integer fields take Python or numpy
     integers, float fields any real number (numpy scalars included); both are stored as
     Python numbers.  ``batch_size``, ``val_rays`` and ``n_val_poses`` are bounded by
-    :data:`MAX_SIZES`; a larger value raises ``ValueError`` naming it and the bound."""
+    :data:`MAX_SIZES`; a larger value raises ``ValueError`` naming it and the bound.
+    Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``dataset`` nests as the
+    DatasetConfig's dict, a path ``checkpoint`` is written as its string)."""
 
     steps: int = 2000
     batch_size: int = 16384
@@ -148,12 +151,6 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.learning_rate must be a finite number > 0 or "
                                  f"None, got {self.learning_rate!r}")
             object.__setattr__(self, "learning_rate", float(self.learning_rate))
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["dataset"] = self.dataset.to_dict()
-        d["checkpoint"] = None if self.checkpoint is None else str(self.checkpoint)
-        return d
 
 
 @dataclass
