@@ -15,10 +15,7 @@
  * Work split: each work-item owns the contiguous range [w*chunk, (w+1)*chunk) (the host picks
  * chunk: large on CPUs, 1 on GPUs so neighbouring work-items touch neighbouring floats).
  */
-#include "common.h"
-
-/* exponent bits all ones: Inf or NaN (a bit test, immune to fast-math isfinite folding) */
-#define NONFINITE(u) (((u) & 0x7f800000u) == 0x7f800000u)
+#include "common.h"   /* NIF_NONFINITE_BITS: Inf or NaN, a bit test (fast-math safe) */
 
 __kernel void adam_check(const __global float *grads, const int n,
                          const __global float *loss, const int has_loss,
@@ -30,11 +27,11 @@ __kernel void adam_check(const __global float *grads, const int n,
     uint bad = 0u;
     for (int i = start; i < end; ++i) {
         uint u = as_uint(grads[i]);
-        bad |= NONFINITE(u) ? 1u : 0u;
+        bad |= NIF_NONFINITE_BITS(u) ? 1u : 0u;
     }
     if (w == 0 && has_loss) {
         uint u = as_uint(loss[0]);
-        bad |= NONFINITE(u) ? 1u : 0u;
+        bad |= NIF_NONFINITE_BITS(u) ? 1u : 0u;
     }
     if (bad) {
         /* only the first work-item to mark this attempt counts the skip */

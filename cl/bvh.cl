@@ -29,20 +29,16 @@
  */
 #pragma OPENCL FP_CONTRACT OFF
 
-#ifndef BVH_STACK_SIZE
-#define BVH_STACK_SIZE 64
-#endif
+/* the shared part only (BVH_INTERSECT_PRIM not defined yet): BVH_STACK_SIZE, BVH_LEAF_TAG,
+ * the box test; and through it cl/common.h */
+#include "bvh_traverse.h"
 
-#define BVH_LEAF_TAG (-1)
-
-/* selects, not fabs/fmin/fmax: PoCL 3.0 does not inline those builtins (5x slower traversal
- * measured with fabs).  Exact for finite values; NaN boxes are rejected before. */
-#define LB_ABSF(x) ((x) < 0.0f ? -(x) : (x))
-#define LB_MIN3(a, b) (float3)((a).x < (b).x ? (a).x : (b).x, (a).y < (b).y ? (a).y : (b).y, (a).z < (b).z ? (a).z : (b).z)
-#define LB_MAX3(a, b) (float3)((a).x > (b).x ? (a).x : (b).x, (a).y > (b).y ? (a).y : (b).y, (a).z > (b).z ? (a).z : (b).z)
+/* selects, not fabs/fmin/fmax (NIF_ABS, NIF_MIN3, NIF_MAX3 of cl/common.h): PoCL 3.0 does
+ * not inline those builtins (5x slower traversal measured with fabs).  Exact for finite
+ * values; NaN boxes are rejected before. */
 #define LB_BOX_OK(lo, hi) ((lo.x <= hi.x) && (lo.y <= hi.y) && (lo.z <= hi.z) \
-    && (LB_ABSF(lo.x) <= 1e30f) && (LB_ABSF(lo.y) <= 1e30f) && (LB_ABSF(lo.z) <= 1e30f) \
-    && (LB_ABSF(hi.x) <= 1e30f) && (LB_ABSF(hi.y) <= 1e30f) && (LB_ABSF(hi.z) <= 1e30f))
+    && (NIF_ABS(lo.x) <= 1e30f) && (NIF_ABS(lo.y) <= 1e30f) && (NIF_ABS(lo.z) <= 1e30f) \
+    && (NIF_ABS(hi.x) <= 1e30f) && (NIF_ABS(hi.y) <= 1e30f) && (NIF_ABS(hi.z) <= 1e30f))
 
 /* ------------------------------------------------------------------ scene bounds */
 
@@ -74,8 +70,8 @@ __kernel void bvh_centroid_bounds(__global const float *lowers, __global const f
             continue;
         }
         const float3 s = lo + hi;
-        smin = LB_MIN3(smin, s);
-        smax = LB_MAX3(smax, s);
+        smin = NIF_MIN3(smin, s);
+        smax = NIF_MAX3(smax, s);
     }
     vstore4((float4)(smin, 0.0f), 2 * g, partial);
     vstore4((float4)(smax, 0.0f), 2 * g + 1, partial);
@@ -211,8 +207,8 @@ __kernel void bvh_bounds(__global const float *lowers, __global const float *upp
         const float4 blo = vn[2 * c.y], bhi = vn[2 * c.y + 1];
         /* min/max of float32 values are exact, so the parent box is the exact union */
         const float3 alo3 = alo.xyz, blo3 = blo.xyz, ahi3 = ahi.xyz, bhi3 = bhi.xyz;
-        const float3 plo = LB_MIN3(alo3, blo3);
-        const float3 phi = LB_MAX3(ahi3, bhi3);
+        const float3 plo = NIF_MIN3(alo3, blo3);
+        const float3 phi = NIF_MAX3(ahi3, bhi3);
         nodes[2 * p] = (float4)(plo, as_float(c.x));
         nodes[2 * p + 1] = (float4)(phi, as_float(c.y));
         node = p;
@@ -224,9 +220,8 @@ __kernel void bvh_bounds(__global const float *lowers, __global const float *upp
 /* Primitive test for the box query: the primitive's own box (the leaf box).  A hit is the
  * overlap of the box's [t_near, t_far] with (tmin, tmax); its t is max(t_near, tmin) (the
  * ray enters the box there, or starts inside it), accepted when < tmax.  Same conservative
- * slab test (and per-ray constants) as the traversal. */
-#include "bvh_traverse.h"     /* shared helpers only (BVH_INTERSECT_PRIM not defined yet) */
-
+ * slab test (and per-ray constants) as the traversal (bvh_box_ray, bvh_box_hit: from the
+ * shared part of bvh_traverse.h, included at the top). */
 typedef struct { BvhBoxRay br; } BoxRay;
 typedef struct { int prim; } BoxHit;
 

@@ -100,6 +100,8 @@
 #ifndef NIF_CL_BVH_TRAVERSE_COMMON_H
 #define NIF_CL_BVH_TRAVERSE_COMMON_H
 
+#include "common.h"
+
 #ifndef BVH_STACK_SIZE
 #define BVH_STACK_SIZE 64
 #endif
@@ -118,18 +120,15 @@
 #endif
 
 /* Plain selects instead of the fabs/fmin/fmax/copysign builtins: PoCL 3.0 does not inline
- * those (measured: fabs() in the box test made traversal 5x slower).  Arguments are
- * evaluated more than once: pass plain values. */
-#define BVH_ABSF(x) ((x) < 0.0f ? -(x) : (x))
-#define BVH_MINF(a, b) ((a) < (b) ? (a) : (b))
-#define BVH_MAXF(a, b) ((a) > (b) ? (a) : (b))
+ * those (measured: fabs() in the box test made traversal 5x slower).  NIF_ABS, NIF_MIN,
+ * NIF_MAX: cl/common.h.  Arguments are evaluated more than once: pass plain values. */
 
 /* Finite, sign-preserving inverse of a direction (see "Robust box test" above). */
 inline float bvh_safe_inv1(const float d)
 {
     /* signbit via the bit pattern keeps -0.0 negative */
     const float safe = (as_int(d) < 0) ? -BVH_DIR_EPS : BVH_DIR_EPS;
-    return 1.0f / (BVH_ABSF(d) >= BVH_DIR_EPS ? d : safe);
+    return 1.0f / (NIF_ABS(d) >= BVH_DIR_EPS ? d : safe);
 }
 
 inline float3 bvh_safe_inv_dir(const float3 d)
@@ -144,12 +143,12 @@ typedef struct { float3 org_lo, org_hi, inv; } BvhBoxRay;
 
 inline BvhBoxRay bvh_box_ray(const float3 org, const float3 dir, const float4 root_lo, const float4 root_hi)
 {
-    const float sx = BVH_MAXF(BVH_ABSF(root_lo.x), BVH_ABSF(root_hi.x));
-    const float sy = BVH_MAXF(BVH_ABSF(root_lo.y), BVH_ABSF(root_hi.y));
-    const float sz = BVH_MAXF(BVH_ABSF(root_lo.z), BVH_ABSF(root_hi.z));
-    const float s = BVH_MAXF(BVH_MAXF(sx, sy), sz);
-    const float ox = BVH_ABSF(org.x), oy = BVH_ABSF(org.y), oz = BVH_ABSF(org.z);
-    const float so = BVH_MAXF(BVH_MAXF(ox, oy), oz);
+    const float sx = NIF_MAX(NIF_ABS(root_lo.x), NIF_ABS(root_hi.x));
+    const float sy = NIF_MAX(NIF_ABS(root_lo.y), NIF_ABS(root_hi.y));
+    const float sz = NIF_MAX(NIF_ABS(root_lo.z), NIF_ABS(root_hi.z));
+    const float s = NIF_MAX(NIF_MAX(sx, sy), sz);
+    const float ox = NIF_ABS(org.x), oy = NIF_ABS(org.y), oz = NIF_ABS(org.z);
+    const float so = NIF_MAX(NIF_MAX(ox, oy), oz);
     const float e = (s + so) * BVH_BOX_REL_EPS;
     BvhBoxRay r;
     r.org_lo = org + (float3)(e);     /* lo - (o + e) = (lo - e) - o */
@@ -166,10 +165,10 @@ inline int bvh_box_hit(const float4 lo, const float4 hi, const BvhBoxRay *r,
     const float ax = (lo.x - r->org_lo.x) * r->inv.x, bx = (hi.x - r->org_hi.x) * r->inv.x;
     const float ay = (lo.y - r->org_lo.y) * r->inv.y, by = (hi.y - r->org_hi.y) * r->inv.y;
     const float az = (lo.z - r->org_lo.z) * r->inv.z, bz = (hi.z - r->org_hi.z) * r->inv.z;
-    float tn = BVH_MAXF(BVH_MAXF(BVH_MINF(ax, bx), BVH_MINF(ay, by)), BVH_MINF(az, bz));
-    float tf = BVH_MINF(BVH_MINF(BVH_MAXF(ax, bx), BVH_MAXF(ay, by)), BVH_MAXF(az, bz));
-    tn = BVH_MAXF(tn, tmin);
-    tf = BVH_MINF(tf, tmax);
+    float tn = NIF_MAX(NIF_MAX(NIF_MIN(ax, bx), NIF_MIN(ay, by)), NIF_MIN(az, bz));
+    float tf = NIF_MIN(NIF_MIN(NIF_MAX(ax, bx), NIF_MAX(ay, by)), NIF_MAX(az, bz));
+    tn = NIF_MAX(tn, tmin);
+    tf = NIF_MIN(tf, tmax);
     *t_enter = tn;
     return tn <= tf;
 }

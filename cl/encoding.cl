@@ -51,9 +51,7 @@
 #define VEC 1
 #endif
 
-/* Force inlining of the helpers (a GNU/clang attribute that clang-based OpenCL compilers
- * accept): PoCL otherwise leaves large helpers as calls. */
-#define NIF_INLINE inline __attribute__((always_inline))
+/* The helpers are NIF_INLINE (cl/common.h): PoCL otherwise leaves large helpers as calls. */
 
 #define N_GAMMA (2 * N_FREQ + 1)
 #define N_OUT_POINT (N_GAMMA * N_LEVELS * N_FEAT)

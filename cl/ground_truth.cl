@@ -36,16 +36,12 @@
 /* extra margin of the box cull, voxel-local units (h/256): far above float32 rounding of the
  * local chord coordinates (~1e-6) and of the watertight test's hit point */
 #define GT_QMARGIN 0.00390625f
-#define GT_INLINE inline __attribute__((always_inline))
 
-#define GT_ABS(x) ((x) < 0.0f ? -(x) : (x))
-#define GT_MIN(a, b) ((a) < (b) ? (a) : (b))
-#define GT_MAX(a, b) ((a) > (b) ? (a) : (b))
-/* vload3 is a call on PoCL 3.0: plain scalar loads (same values) */
-#define GT_LD3(i, p) ((float3)((p)[3 * (size_t)(i)], (p)[3 * (size_t)(i) + 1], (p)[3 * (size_t)(i) + 2]))
-#define GT_CLAMP01(x) ((x) < 0.0f ? 0.0f : ((x) > 1.0f ? 1.0f : (x)))
+/* NIF_ABS, NIF_MIN, NIF_MAX, NIF_CLAMP01, NIF_LD3 (plain scalar loads: vload3 is a call on
+ * PoCL 3.0; same values), NIF_INLINE */
+#include "common.h"
 
-#define WT_INLINE GT_INLINE
+#define WT_INLINE NIF_INLINE
 #include "watertight.h"
 
 __kernel void ground_truth(const int nrays, const int S, const int N, const int R,
@@ -77,7 +73,7 @@ __kernel void ground_truth(const int nrays, const int S, const int N, const int 
     for (int k = ws; k < kend && !found; ++k) {
         const size_t sl = base + (size_t)k;
         const int v = voxel[sl];
-        const float3 a = GT_LD3(sl, r0s), b = GT_LD3(sl, r1s);
+        const float3 a = NIF_LD3(sl, r0s), b = NIF_LD3(sl, r1s);
         const float3 dv = b - a;
         const float L = length(dv);
         if (L > 0.0f) {
@@ -91,9 +87,9 @@ __kernel void ground_truth(const int nrays, const int S, const int N, const int 
             const float3 la = (float3)(a.x * Rf - (float)vx.x, a.y * Rf - (float)vx.y,
                                        a.z * Rf - (float)vx.z);
             const float3 ld = dv * Rf;
-            const float3 ldd = (float3)(GT_ABS(ld.x) >= 1e-20f ? ld.x : (ld.x < 0.0f ? -1e-20f : 1e-20f),
-                                        GT_ABS(ld.y) >= 1e-20f ? ld.y : (ld.y < 0.0f ? -1e-20f : 1e-20f),
-                                        GT_ABS(ld.z) >= 1e-20f ? ld.z : (ld.z < 0.0f ? -1e-20f : 1e-20f));
+            const float3 ldd = (float3)(NIF_ABS(ld.x) >= 1e-20f ? ld.x : (ld.x < 0.0f ? -1e-20f : 1e-20f),
+                                        NIF_ABS(ld.y) >= 1e-20f ? ld.y : (ld.y < 0.0f ? -1e-20f : 1e-20f),
+                                        NIF_ABS(ld.z) >= 1e-20f ? ld.z : (ld.z < 0.0f ? -1e-20f : 1e-20f));
             const float3 inv = (float3)(1.0f) / ldd;
             const float3 org = -la * inv;      /* s at local coordinate x: x * inv + org */
             const float qs = 1.0f / GT_QSCALE;
@@ -105,10 +101,10 @@ __kernel void ground_truth(const int nrays, const int S, const int N, const int 
                 const float3 blo = (float3)((float)q.s0, (float)q.s1, (float)q.s2) * qs - (GT_QOFF + GT_QMARGIN);
                 const float3 bhi = (float3)((float)q.s3, (float)q.s4, (float)q.s5) * qs - (GT_QOFF - GT_QMARGIN);
                 const float3 s_a = blo * inv + org, s_b = bhi * inv + org;
-                const float3 s_n = (float3)(GT_MIN(s_a.x, s_b.x), GT_MIN(s_a.y, s_b.y), GT_MIN(s_a.z, s_b.z));
-                const float3 s_f = (float3)(GT_MAX(s_a.x, s_b.x), GT_MAX(s_a.y, s_b.y), GT_MAX(s_a.z, s_b.z));
-                const float s_in = GT_MAX(GT_MAX(GT_MAX(s_n.x, s_n.y), s_n.z), sl0);
-                const float s_out = GT_MIN(GT_MIN(GT_MIN(s_f.x, s_f.y), s_f.z), sl1);
+                const float3 s_n = (float3)(NIF_MIN(s_a.x, s_b.x), NIF_MIN(s_a.y, s_b.y), NIF_MIN(s_a.z, s_b.z));
+                const float3 s_f = (float3)(NIF_MAX(s_a.x, s_b.x), NIF_MAX(s_a.y, s_b.y), NIF_MAX(s_a.z, s_b.z));
+                const float s_in = NIF_MAX(NIF_MAX(NIF_MAX(s_n.x, s_n.y), s_n.z), sl0);
+                const float s_out = NIF_MIN(NIF_MIN(NIF_MIN(s_f.x, s_f.y), s_f.z), sl1);
                 if (s_in > s_out) continue;
                 float bu, bv, bw;
                 const float s = wt_triangle(&r, ctris[3 * c].xyz, ctris[3 * c + 1].xyz,
@@ -119,7 +115,7 @@ __kernel void ground_truth(const int nrays, const int S, const int N, const int 
             }
             if (htri >= 0) {
                 found = 1; hk = k - ws; hslot = k; hv = v; hL = L;
-                hs = GT_CLAMP01(hs);
+                hs = NIF_CLAMP01(hs);
                 break;
             }
         }
@@ -155,12 +151,12 @@ __kernel void ground_truth(const int nrays, const int S, const int N, const int 
     nr = normalize(nr);
     vstore3(nr, i, o_nr);
     /* deformed normal: J^{-T} n via the cofactors of the trilinear Jacobian */
-    const float3 ra = GT_LD3(sl, r0s), rb = GT_LD3(sl, r1s);
+    const float3 ra = NIF_LD3(sl, r0s), rb = NIF_LD3(sl, r1s);
     const float3 p = ra + hs * (rb - ra);
     const int4 vx = vload4(hv, occ);
-    const float u = GT_CLAMP01(p.x * (float)R - (float)vx.x);
-    const float v = GT_CLAMP01(p.y * (float)R - (float)vx.y);
-    const float w = GT_CLAMP01(p.z * (float)R - (float)vx.z);
+    const float u = NIF_CLAMP01(p.x * (float)R - (float)vx.x);
+    const float v = NIF_CLAMP01(p.y * (float)R - (float)vx.y);
+    const float w = NIF_CLAMP01(p.z * (float)R - (float)vx.z);
     const int pose = poses[i * pose_stride];
     __global const float *P = vcorners + ((size_t)pose * (size_t)N + (size_t)hv) * 24;
     float3 Ju = (float3)(0.0f), Jv = (float3)(0.0f), Jw = (float3)(0.0f);

@@ -4,7 +4,8 @@
  * nif_cl/reference/traverse.py (its docstring is the specification; this header implements
  * the same rules in float32).  Buffer layouts: the top of cl/traverse.cl.
  *
- * Parts: the ray set-up of the watertight test (TRay), one voxel's 12 face triangles at once
+ * Parts: the ray (TRay: the ray set-up of the watertight test, WtRay of cl/watertight.h, and
+ * the traversal's extras), one voxel's 12 face triangles at once
  * (Hex: hex_shear, hex_tris, hex_groups, hex_interval, hex_pick), rest points on faces and
  * inside voxels (rest_on_face, newton_rest), the BVH query for the first voxel event after a
  * cursor (trav_query), and the per-ray state machine that yields one segment at a time
@@ -18,7 +19,14 @@
 #ifdef cl_khr_fp64
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 #define TRAV_HAVE_FP64 1
+#define WT_HAVE_FP64 1         /* watertight.h's contract (only its ray set-up is used here) */
 #endif
+
+/* NIF_ABS, NIF_MIN, NIF_MAX, NIF_CLAMP01 (selects, not the builtins), NIF_INLINE (helpers
+ * holding float8/float16 values must be inlined: PoCL splits them otherwise), NIF_LD3 and
+ * NIF_ST3 (vload3/vstore3 are calls on PoCL 3.0: plain scalar accesses, same values) */
+#include "common.h"
+#include "watertight.h"        /* WtRay, wt_setup: the ray set-up of the watertight test */
 
 #ifndef TRAV_EPS_REL
 #define TRAV_EPS_REL 1e-5f
@@ -29,29 +37,15 @@
 #ifndef TRAV_NEWTON_ITERS
 #define TRAV_NEWTON_ITERS 8
 #endif
-#ifndef BVH_STACK_SIZE
-#define BVH_STACK_SIZE 64
-#endif
 
 #define TRAV_OVERFLOW 1
 #define TRAV_GUARD 2
 #define TRAV_STACK 8
 
-#define TRAV_ABS(x) ((x) < 0.0f ? -(x) : (x))
-#define TRAV_MAX(a, b) ((a) > (b) ? (a) : (b))
-#define TRAV_MIN(a, b) ((a) < (b) ? (a) : (b))
-#define TRAV_CLAMP01(x) ((x) < 0.0f ? 0.0f : ((x) > 1.0f ? 1.0f : (x)))
-
 #define TRAV_ALIGN(n) __attribute__((aligned(n)))
-/* helpers holding float8/float16 values must be inlined (PoCL splits them otherwise) */
-#define TRAV_INLINE inline __attribute__((always_inline))
 
-/* vload3/vstore3/vload4 are calls on PoCL 3.0 (not inlined): plain scalar accesses instead
- * (same values). */
-#define TRAV_LD3(i, p) ((float3)((p)[3 * (size_t)(i)], (p)[3 * (size_t)(i) + 1], (p)[3 * (size_t)(i) + 2]))
+/* vload4 is a call on PoCL 3.0 (not inlined): plain scalar loads instead (same values) */
 #define TRAV_LD4I(i, p) ((int4)((p)[4 * (size_t)(i)], (p)[4 * (size_t)(i) + 1], (p)[4 * (size_t)(i) + 2], (p)[4 * (size_t)(i) + 3]))
-#define TRAV_ST3(v, i, p) do { const float3 _v = (v); (p)[3 * (size_t)(i)] = _v.x; \
-    (p)[3 * (size_t)(i) + 1] = _v.y; (p)[3 * (size_t)(i) + 2] = _v.z; } while (0)
 
 /* local corners of face triangle j = 2f+t (grid.FACE_QUADS split (q0,q1,q2), (q0,q2,q3)) */
 __constant uchar TRAV_LT[36] = {0, 4, 6, 0, 6, 2, 1, 3, 7, 1, 7, 5, 0, 1, 5, 0, 5, 4,
@@ -60,36 +54,23 @@ __constant uchar TRAV_LT[36] = {0, 4, 6, 0, 6, 2, 1, 3, 7, 1, 7, 5, 0, 1, 5, 0, 
 __constant uchar TRAV_TWIN[12] = {3, 2, 1, 0, 7, 6, 5, 4, 11, 10, 9, 8};
 
 typedef struct {
-    float3 o, d;
-    int kx, ky, kz;
-    float sx, sy, sz;
+    WtRay wt;          /* origin wt.o and the shear constants kx, ky, kz, sx, sy, sz */
+    float3 d;          /* direction */
     float omax;        /* max |o_i|, for the tolerance */
     float tmax;        /* the ray's tmax (query events beyond it are not events) */
 } TRay;
 
-inline float trav_comp(const float3 a, const int k) { return k == 0 ? a.x : (k == 1 ? a.y : a.z); }
-
 inline TRay trav_setup(const float3 o, const float3 d, const float tmax)
 {
     TRay r;
-    r.o = o;
+    r.wt = wt_setup(o, d);
     r.d = d;
-    const float ax = TRAV_ABS(d.x), ay = TRAV_ABS(d.y), az = TRAV_ABS(d.z);
-    const int kz = (ax >= ay) ? ((ax >= az) ? 0 : 2) : ((ay >= az) ? 1 : 2);
-    int kx = kz + 1; if (kx == 3) kx = 0;
-    int ky = kx + 1; if (ky == 3) ky = 0;
-    const float dz = trav_comp(d, kz);
-    if (dz < 0.0f) { const int tmp = kx; kx = ky; ky = tmp; }
-    r.kx = kx; r.ky = ky; r.kz = kz;
-    r.sx = trav_comp(d, kx) / dz;
-    r.sy = trav_comp(d, ky) / dz;
-    r.sz = 1.0f / dz;
-    r.omax = TRAV_MAX(TRAV_MAX(TRAV_ABS(o.x), TRAV_ABS(o.y)), TRAV_ABS(o.z));
+    r.omax = NIF_MAX(NIF_MAX(NIF_ABS(o.x), NIF_ABS(o.y)), NIF_ABS(o.z));
     r.tmax = tmax;
     return r;
 }
 
-inline float trav_eps(const TRay *r, const float t) { return TRAV_EPS_REL * (1.0f + r->omax + TRAV_ABS(t)); }
+inline float trav_eps(const TRay *r, const float t) { return TRAV_EPS_REL * (1.0f + r->omax + NIF_ABS(t)); }
 
 /* ------------------------------------------------------------------ one voxel */
 
@@ -113,13 +94,13 @@ inline void hex_load(Hex *h, __global const float *corners, const int v)
 {
     __global const float *p = corners + (size_t)v * 24;
 #pragma unroll
-    for (int c = 0; c < 8; ++c) h->P[c] = TRAV_LD3(c, p);
+    for (int c = 0; c < 8; ++c) h->P[c] = NIF_LD3(c, p);
 }
 
 /* The 8 corners in ray space (Woop et al.): X, Y across the ray, Z along it (float8 over the
  * corners; the same arithmetic per corner as the scalar form q = P - o, X = q_kx - Sx q_kz,
  * Y = q_ky - Sy q_kz, Z = Sz q_kz). */
-TRAV_INLINE void hex_shear(Hex *h, const TRay *r)
+NIF_INLINE void hex_shear(Hex *h, const WtRay *r)
 {
     const float8 px = (float8)(h->P[0].x, h->P[1].x, h->P[2].x, h->P[3].x,
                                h->P[4].x, h->P[5].x, h->P[6].x, h->P[7].x) - r->o.x;
@@ -146,7 +127,7 @@ TRAV_INLINE void hex_shear(Hex *h, const TRay *r)
  * U = Cx By - Cy Bx, V = Ax Cy - Ay Cx, W = Bx Ay - By Ax, a hit unless the signs are mixed,
  * det = U + V + W, t = (U Za + V Zb + W Zc) / det.  A triangle with an exactly-zero float edge
  * function is then redone alone in double (where the device has fp64), as before. */
-TRAV_INLINE void hex_tris(Hex *h)
+NIF_INLINE void hex_tris(Hex *h)
 {
     const float8 X = *(const float8 *)h->X, Y = *(const float8 *)h->Y, Z = *(const float8 *)h->Z;
     const float16 Ax = TRAV_GA(X), Ay = TRAV_GA(Y), Az = TRAV_GA(Z);
@@ -200,9 +181,9 @@ TRAV_INLINE void hex_tris(Hex *h)
 #endif
 }
 
-TRAV_INLINE void hex_hits(Hex *h, const TRay *r)
+NIF_INLINE void hex_hits(Hex *h, const TRay *r)
 {
-    hex_shear(h, r);
+    hex_shear(h, &r->wt);
     hex_tris(h);
 }
 
@@ -236,8 +217,8 @@ inline void hex_groups(Hex *h, const TRay *r, const float e)
         for (int j = 0; j < 12; ++j) {
             const float t = h->t[j];
             if (t < INFINITY) {
-                if (h->det[j] > 0.0f) { ++ne; e0 = TRAV_MIN(e0, t); e1 = TRAV_MAX(e1, t); }
-                else { ++nl; l0 = TRAV_MIN(l0, t); l1 = TRAV_MAX(l1, t); }
+                if (h->det[j] > 0.0f) { ++ne; e0 = NIF_MIN(e0, t); e1 = NIF_MAX(e1, t); }
+                else { ++nl; l0 = NIF_MIN(l0, t); l1 = NIF_MAX(l1, t); }
             }
         }
         if (ne + nl == 0) { h->ng = 0; for (int j = 0; j < 12; ++j) h->gid[j] = -1; return; }
@@ -292,7 +273,7 @@ inline void hex_groups(Hex *h, const TRay *r, const float e)
         else if (h->g_ent[g + 1] && !h->g_lea[g + 1]) a = 0;
         else {
             const float tm = 0.5f * (h->g_t1[g] + h->g_t0[g + 1]);
-            a = hex_winding(h, r->o + tm * r->d) > 0.5f ? 1 : 0;
+            a = hex_winding(h, r->wt.o + tm * r->d) > 0.5f ? 1 : 0;
         }
         h->after[g] = (uchar)a;
     }
@@ -348,7 +329,7 @@ inline float3 rest_on_face(const int4 vx, const int j, const float U, const floa
         if (c & 2) l[1] += b[k];
         if (c & 4) l[2] += b[k];
     }
-    for (int a = 0; a < 3; ++a) l[a] = TRAV_CLAMP01(l[a]);
+    for (int a = 0; a < 3; ++a) l[a] = NIF_CLAMP01(l[a]);
     const int f = j >> 1;
     l[f >> 1] = (float)(f & 1);
     return (float3)(((float)vx.x + l[0]) * h, ((float)vx.y + l[1]) * h, ((float)vx.z + l[2]) * h);
@@ -377,14 +358,14 @@ inline float3 newton_rest(const float3 P[8], const float3 p, const int4 vx, cons
         /* solve [Ju Jv Jw] s = rr by Cramer's rule */
         const float3 cvw = cross(Jv, Jw);
         const float dt = dot(Ju, cvw);
-        if (!(TRAV_ABS(dt) > 1e-30f)) break;
+        if (!(NIF_ABS(dt) > 1e-30f)) break;
         const float id = 1.0f / dt;
         const float s0 = dot(rr, cvw) * id;
         const float s1 = dot(Ju, cross(rr, Jw)) * id;
         const float s2 = dot(Ju, cross(Jv, rr)) * id;
-        u = TRAV_CLAMP01(u - s0);
-        v = TRAV_CLAMP01(v - s1);
-        w = TRAV_CLAMP01(w - s2);
+        u = NIF_CLAMP01(u - s0);
+        v = NIF_CLAMP01(v - s1);
+        w = NIF_CLAMP01(w - s2);
     }
     return (float3)(((float)vx.x + u) * h, ((float)vx.y + v) * h, ((float)vx.z + w) * h);
 }
@@ -413,14 +394,14 @@ inline float query_voxel(const int w, const float tmax_cut, const QPayload *q, Q
     if (skip[w]) return INFINITY;
     Hex h;
     hex_load(&h, corners, w);
-    hex_shear(&h, &q->ray);
+    hex_shear(&h, &q->ray.wt);
     {
         float x0 = h.X[0], x1 = h.X[0], y0 = h.Y[0], y1 = h.Y[0], z0 = h.Z[0], z1 = h.Z[0];
 #pragma unroll
         for (int c = 1; c < 8; ++c) {
-            x0 = TRAV_MIN(x0, h.X[c]); x1 = TRAV_MAX(x1, h.X[c]);
-            y0 = TRAV_MIN(y0, h.Y[c]); y1 = TRAV_MAX(y1, h.Y[c]);
-            z0 = TRAV_MIN(z0, h.Z[c]); z1 = TRAV_MAX(z1, h.Z[c]);
+            x0 = NIF_MIN(x0, h.X[c]); x1 = NIF_MAX(x1, h.X[c]);
+            y0 = NIF_MIN(y0, h.Y[c]); y1 = NIF_MAX(y1, h.Y[c]);
+            z0 = NIF_MIN(z0, h.Z[c]); z1 = NIF_MAX(z1, h.Z[c]);
         }
 #ifdef TRAV_HAVE_FP64
         /* All 8 sheared corners strictly on one side of the ray (x or y of ray space): no
@@ -434,7 +415,7 @@ inline float query_voxel(const int w, const float tmax_cut, const QPayload *q, Q
          * few roundings: t >= min Z - 8 ulp(max |Z|).  When even that lies beyond the best key
          * + e, the voxel is rejected below anyway (tfirst > key + e): skip the triangles.
          * The margin 2^-18 max|Z| is 8x the rounding bound. */
-        const float za = TRAV_MAX(TRAV_ABS(z0), TRAV_ABS(z1));
+        const float za = NIF_MAX(NIF_ABS(z0), NIF_ABS(z1));
         if (z0 - za * 3.814697265625e-06f > hit->key + q->e) return INFINITY;
     }
     hex_tris(&h);
@@ -442,7 +423,7 @@ inline float query_voxel(const int w, const float tmax_cut, const QPayload *q, Q
      * needs a hit before the cursor, an entered one has its key at a hit or the cursor) */
     float tfirst = INFINITY;
 #pragma unroll
-    for (int j = 0; j < 12; ++j) tfirst = TRAV_MIN(tfirst, h.t[j]);
+    for (int j = 0; j < 12; ++j) tfirst = NIF_MIN(tfirst, h.t[j]);
     if (tfirst > hit->key + q->e) return INFINITY;
     hex_groups(&h, &q->ray, q->e);
     float ts;
@@ -489,7 +470,7 @@ inline float trav_closest(__global const float4 *root, __global const float4 *pa
 {
     if (num_prims <= 0) return INFINITY;
     const float4 root_lo = root[0], root_hi = root[1];
-    const BvhBoxRay br = bvh_box_ray(q->ray.o, q->ray.d, root_lo, root_hi);
+    const BvhBoxRay br = bvh_box_ray(q->ray.wt.o, q->ray.d, root_lo, root_hi);
     float t_best = INFINITY;
     float t_cut = tmax;
     float t_enter;
@@ -583,7 +564,7 @@ inline float trav_closest_wide(__global const float4 *root, __global const float
 {
     if (num_prims <= 0) return INFINITY;
     const float4 root_lo = root[0], root_hi = root[1];
-    const BvhBoxRay br = bvh_box_ray(q->ray.o, q->ray.d, root_lo, root_hi);
+    const BvhBoxRay br = bvh_box_ray(q->ray.wt.o, q->ray.d, root_lo, root_hi);
     float t_best = INFINITY;
     float t_cut = tmax;
     float t_enter;
@@ -606,10 +587,10 @@ inline float trav_closest_wide(__global const float4 *root, __global const float
         const float4 ay = (rec[1] - oly) * ivy, by = (rec[4] - ohy) * ivy;
         const float4 az = (rec[2] - olz) * ivz, bz = (rec[5] - ohz) * ivz;
         const int4 ch = as_int4(rec[6]);
-        float4 tn = BVH_MAXF(BVH_MAXF(BVH_MINF(ax, bx), BVH_MINF(ay, by)), BVH_MINF(az, bz));
-        float4 tf = BVH_MINF(BVH_MINF(BVH_MAXF(ax, bx), BVH_MAXF(ay, by)), BVH_MAXF(az, bz));
-        tn = BVH_MAXF(tn, tmin4);
-        tf = BVH_MINF(tf, (float4)(t_cut));
+        float4 tn = NIF_MAX(NIF_MAX(NIF_MIN(ax, bx), NIF_MIN(ay, by)), NIF_MIN(az, bz));
+        float4 tf = NIF_MIN(NIF_MIN(NIF_MAX(ax, bx), NIF_MAX(ay, by)), NIF_MAX(az, bz));
+        tn = NIF_MAX(tn, tmin4);
+        tf = NIF_MIN(tf, (float4)(t_cut));
         const int4 hm = (tn <= tf) & (ch != (int4)(TRAV_WIDE_EMPTY));
         const float tv[4] = {tn.x, tn.y, tn.z, tn.w};
         const int cv[4] = {ch.x, ch.y, ch.z, ch.w};
@@ -712,7 +693,7 @@ typedef struct {
     int entry, exit;
 } TSeg;
 
-TRAV_INLINE void trav_state_start(TState *s, const float tmin)
+NIF_INLINE void trav_state_start(TState *s, const float tmin)
 {
     s->phase = 0;
     s->cur = tmin;
@@ -730,7 +711,7 @@ TRAV_INLINE void trav_state_start(TState *s, const float tmin)
  * moved past it, 0 when the ray has no more (then phase is 2; status has TRAV_GUARD when the
  * step guard stopped it).  The rules of reference.traverse; qlog (qcap > 0) logs the cursors
  * of the first qcap queries at qlog[qbase + k]. */
-TRAV_INLINE int trav_next(TState *s, TSeg *sg, const TRay *r, const float tmax, const float h,
+NIF_INLINE int trav_next(TState *s, TSeg *sg, const TRay *r, const float tmax, const float h,
                           const int max_steps, const int N,
                           __global const float *cb, __global const uchar *sb,
                           __global const float4 *nb, __global const float4 *pb,
@@ -756,7 +737,7 @@ TRAV_INLINE int trav_next(TState *s, TSeg *sg, const TRay *r, const float tmax, 
                 s->ce = -1;
                 Hex hq;
                 hex_load(&hq, cb, s->cv);
-                s->cr = newton_rest(hq.P, r->o + s->ct0 * r->d, vx, h);
+                s->cr = newton_rest(hq.P, r->wt.o + s->ct0 * r->d, vx, h);
             }
             s->phase = 1;
         }
@@ -792,11 +773,11 @@ TRAV_INLINE int trav_next(TState *s, TSeg *sg, const TRay *r, const float tmax, 
         if (tex > tmax) {
             sg->t1 = tmax;
             sg->exit = -1;
-            sg->r1 = newton_rest(hx.P, r->o + tmax * r->d, vx, h);
+            sg->r1 = newton_rest(hx.P, r->wt.o + tmax * r->d, vx, h);
             s->phase = 2;
             return 1;
         }
-        const float t1 = TRAV_MAX(tex, ct0);
+        const float t1 = NIF_MAX(tex, ct0);
         const float3 r1 = rest_on_face(vx, j, hx.U[j], hx.V[j], hx.W[j], hx.det[j], h);
         sg->t1 = t1;
         sg->r1 = r1;

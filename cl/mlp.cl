@@ -1,7 +1,8 @@
 /* Fused MLP of nif_cl: inference, and the fused training step (forward + multi-task loss +
  * backward + per-work-group weight-gradient reduction).  OpenCL C 1.2, no extensions.
  * Float64 twin: nif_cl/reference/mlp.py and nif_cl/reference/loss.py; host glue:
- * nif_cl/network.py (NetworkConfig, Network) and nif_cl/loss.py (LossConfig, Loss).
+ * nif_cl/network.py (NetworkConfig, Network) and nif_cl/loss.py (LossConfig, Loss).  The
+ * loss itself (its LOSS_* defines, the good-sample test, loss16) is in cl/loss.h.
  *
  * Network: n_in -> W (ReLU) x H -> n_out = 8 + M, no activation on the last layer; the
  * heads act on it.  Output columns (raw z_out): 0 occlusion logit, 1 distance, 2-4 normal,
@@ -74,34 +75,6 @@
 #define MLP_TROWS 2
 #endif
 #define MLP_TILE (MLP_WG * MLP_TROWS)
-/* loss: weighting 0 uncertainty, 1 fixed; distance loss 0 log-MSE, 1 normalized MSE */
-#ifndef LOSS_WEIGHTING
-#define LOSS_WEIGHTING 0
-#endif
-#ifndef LOSS_DIST
-#define LOSS_DIST 0
-#endif
-#ifndef LOSS_DIST_EPS
-#define LOSS_DIST_EPS 1e-3f
-#endif
-#ifndef LOSS_NORMAL_EPS
-#define LOSS_NORMAL_EPS 1e-6f
-#endif
-#ifndef LOSS_FIXED_W0
-#define LOSS_FIXED_W0 1.0f
-#endif
-#ifndef LOSS_FIXED_W1
-#define LOSS_FIXED_W1 1.0f
-#endif
-#ifndef LOSS_FIXED_W2
-#define LOSS_FIXED_W2 1.0f
-#endif
-#ifndef LOSS_FIXED_W3
-#define LOSS_FIXED_W3 1.0f
-#endif
-#ifndef LOSS_FIXED_W4
-#define LOSS_FIXED_W4 1.0f
-#endif
 
 #if (MLP_W % 16) != 0 || MLP_W < 16
 #error "MLP_W must be a positive multiple of 16"
@@ -153,7 +126,7 @@
 typedef float16 V16;
 
 /* No builtin calls in these: see the header. */
-inline int fin(const float x) { return (as_uint(x) & 0x7f800000u) != 0x7f800000u; }
+inline int fin(const float x) { return !NIF_NONFINITE_BITS(as_uint(x)); }
 inline V16 relu16(const V16 v) { return as_float16(as_int16(v) & (v > (V16)(0.0f))); }
 inline V16 mask16(const V16 d, const V16 h) { return as_float16(as_int16(d) & (h > (V16)(0.0f))); }
 inline float sigm(const float z) { return 1.0f / (1.0f + exp(-z)); }
@@ -341,144 +314,9 @@ __kernel void mlp_infer(__global const float *packed,
 
 /* --------------------------------------------------------------------------- loss */
 
-inline float fixed_w(const int i)
-{
-    return i == 0 ? LOSS_FIXED_W0 : i == 1 ? LOSS_FIXED_W1 : i == 2 ? LOSS_FIXED_W2
-         : i == 3 ? LOSS_FIXED_W3 : LOSS_FIXED_W4;
-}
-
-/* k_i: 1 for classification (occlusion, material), 0.5 for regression */
-inline float task_kind(const int i) { return (i == 0 || i == 4) ? 1.0f : 0.5f; }
-
-/* The "good sample" test shared by mlp_prepare and mlp_train (see nif_cl/loss.py). */
-inline int sample_ok(const __global float *x, const __global float *tg, const int lab,
-                     const float w, int *hit)
-{
-    int ok = fin(w) && w >= 0.0f;
-    for (int k = 0; k < MLP_N_IN; ++k) ok &= fin(x[k]);
-    const float y = tg[0];
-    ok &= fin(y);
-    const int ht = y > 0.5f;
-    if (ht) {
-        for (int c = 1; c < 8; ++c) ok &= fin(tg[c]);
-        ok &= tg[1] >= 0.0f;
-        ok &= (lab >= 0) && (lab < MLP_M);
-    }
-    *hit = ht;
-    return ok;
-}
-
-/* Mask helpers on float16 (no builtin calls): m is an int16 from a comparison (-1 true). */
-inline V16 vsel(const V16 f, const V16 t, const int16 m)
-{
-    return as_float16((as_int16(t) & m) | (as_int16(f) & ~m));
-}
-inline V16 vone(const int16 m) { return as_float16(as_int16((V16)(1.0f)) & m); }
-inline V16 vabs(const V16 v) { return as_float16(as_int16(v) & (int16)(0x7fffffff)); }
-inline V16 vsigm(const V16 z) { return (V16)(1.0f) / ((V16)(1.0f) + exp(-z)); }
-
-/* The loss of 16 samples at once (tile rows 16c .. 16c+15), on the transposed tile arrays:
- * ZT[j*TILE + sl] holds z_out on entry and dTotal/dz_out on exit (with the batch
- * coefficients coef[i] = lambda_i / count_i folded in); TT[c*TILE + sl] the targets
- * (zeroed where unused), WL the weights (0 for bad or absent rows), HM 1 on good hits,
- * LB the labels (0 where unused); LS[i*TILE + sl] gets the weighted loss terms.  Every
- * lane is computed on finite values and masked by its weight and hit flag. */
-__attribute__((always_inline)) inline void loss16(const int c, __global const float *coef,
-                                                  __local V16 *ZT, __local const V16 *TT,
-                                                  __local const V16 *WL, __local const V16 *HM,
-                                                  __local const int16 *LB, __local V16 *LS)
-{
-#define TV (MLP_TILE / 16)
-    const V16 w = WL[c];
-    const V16 hw = w * HM[c];  /* weight of the hit-only tasks */
-    const V16 y = TT[0 * TV + c];
-
-    /* occlusion: stable BCE; one exp(-|z|) for the loss and the sigmoid */
-    const V16 zo = ZT[0 * TV + c];
-    const V16 e0 = exp(-vabs(zo));
-    const V16 i0 = (V16)(1.0f) / ((V16)(1.0f) + e0);
-    const V16 p0 = vsel(e0 * i0, i0, zo >= (V16)(0.0f));
-    LS[0 * TV + c] = w * (relu16(zo) - zo * y + log1p(e0));
-    ZT[0 * TV + c] = (coef[0] * w) * (p0 - y);
-
-    /* distance */
-    const V16 zd = ZT[1 * TV + c];
-    V16 D = TT[1 * TV + c];
-#if MLP_DIST_ACT == 0
-    const V16 d = relu16(zd);
-    const V16 dd = vone(zd > (V16)(0.0f));
-#else
-    const V16 sg = vsigm(zd);
-    const V16 d = MLP_MAX_DIST * sg;
-    const V16 dd = MLP_MAX_DIST * sg * ((V16)(1.0f) - sg);
-    D = relu16(D);
-    D = vsel(D, (V16)(MLP_MAX_DIST), D > (V16)(MLP_MAX_DIST));
-#endif
-#if LOSS_DIST == 0
-    const V16 rr = log((d + LOSS_DIST_EPS) / (D + LOSS_DIST_EPS));
-    LS[1 * TV + c] = hw * rr * rr;
-    ZT[1 * TV + c] = (coef[1] * hw) * ((2.0f * rr) / (d + LOSS_DIST_EPS)) * dd;
-#else
-    const V16 rr = (d - D) * (1.0f / MLP_MAX_DIST);
-    LS[1 * TV + c] = hw * rr * rr;
-    ZT[1 * TV + c] = (coef[1] * hw) * (rr * (2.0f / MLP_MAX_DIST)) * dd;
-#endif
-
-    /* normal: 1 - cos, both normalized with a safe epsilon */
-    {
-        const float e2 = LOSS_NORMAL_EPS * LOSS_NORMAL_EPS;
-        const V16 nx = ZT[2 * TV + c], ny = ZT[3 * TV + c], nz = ZT[4 * TV + c];
-        const V16 inv_n = (V16)(1.0f) / sqrt(nx * nx + ny * ny + nz * nz + e2);
-        const V16 ux = nx * inv_n, uy = ny * inv_n, uz = nz * inv_n;
-        const V16 tx0 = TT[2 * TV + c], ty0 = TT[3 * TV + c], tz0 = TT[4 * TV + c];
-        const V16 inv_t = (V16)(1.0f) / sqrt(tx0 * tx0 + ty0 * ty0 + tz0 * tz0 + e2);
-        const V16 tx = tx0 * inv_t, ty = ty0 * inv_t, tz = tz0 * inv_t;
-        const V16 cs = ux * tx + uy * ty + uz * tz;
-        LS[2 * TV + c] = hw * ((V16)(1.0f) - cs);
-        const V16 kn = -(coef[2] * hw) * inv_n;
-        ZT[2 * TV + c] = kn * (tx - cs * ux);
-        ZT[3 * TV + c] = kn * (ty - cs * uy);
-        ZT[4 * TV + c] = kn * (tz - cs * uz);
-    }
-
-    /* albedo: sigmoid, L1 averaged over RGB (sign(0) = 0) */
-    {
-        V16 l1 = (V16)(0.0f);
-        const V16 ka = (coef[3] * (1.0f / 3.0f)) * hw;
-        for (int ch = 0; ch < 3; ++ch) {
-            const V16 a = vsigm(ZT[(5 + ch) * TV + c]);
-            const V16 df = a - TT[(5 + ch) * TV + c];
-            l1 += vabs(df);
-            const V16 sg_df = vone(df > (V16)(0.0f)) - vone(df < (V16)(0.0f));
-            ZT[(5 + ch) * TV + c] = ka * sg_df * a * ((V16)(1.0f) - a);
-        }
-        LS[3 * TV + c] = hw * l1 * (1.0f / 3.0f);
-    }
-
-    /* material: softmax cross-entropy */
-    {
-        const int16 lab = LB[c];
-        V16 zm = ZT[8 * TV + c];
-        for (int j = 1; j < MLP_M; ++j) {
-            const V16 zj = ZT[(8 + j) * TV + c];
-            zm = vsel(zm, zj, zj > zm);
-        }
-        V16 se = (V16)(0.0f), zl = (V16)(0.0f);
-        for (int j = 0; j < MLP_M; ++j) {
-            const V16 zj = ZT[(8 + j) * TV + c];
-            const V16 ex = exp(zj - zm);
-            se += ex;
-            zl = vsel(zl, zj, lab == (int16)(j));
-            ZT[(8 + j) * TV + c] = ex;  /* kept for the gradient below */
-        }
-        LS[4 * TV + c] = hw * (zm + log(se) - zl);
-        const V16 km = coef[4] * hw;
-        const V16 inv_se = (V16)(1.0f) / se;
-        for (int j = 0; j < MLP_M; ++j)
-            ZT[(8 + j) * TV + c] = km * (ZT[(8 + j) * TV + c] * inv_se - vone(lab == (int16)(j)));
-    }
-#undef TV
-}
+/* The loss terms (LOSS_* defines, fixed_w, task_kind, sample_ok, the float16 mask helpers
+ * and loss16): cl/loss.h. */
+#include "loss.h"
 
 /* --------------------------------------------------------------------------- training */
 

@@ -102,7 +102,7 @@ __kernel void query_advance(const int m, __global const int *rows,
     const int ray = rows[i];
     const float h = 1.0f / (float)R;
     const float tmax = tmaxs[ray];
-    const TRay r = trav_setup(TRAV_LD3(ray, origins), TRAV_LD3(ray, dirs), tmax);
+    const TRay r = trav_setup(NIF_LD3(ray, origins), NIF_LD3(ray, dirs), tmax);
     TState s;
     s.phase = st_i[5 * ray];
     s.cv = st_i[5 * ray + 1];
@@ -150,8 +150,8 @@ __kernel void query_advance(const int m, __global const int *rows,
             w_voxel[w] = sg[k].voxel;
             w_t0[w] = sg[k].t0;
             w_t1[w] = sg[k].t1;
-            TRAV_ST3(sg[k].r0, w, w_r0);
-            TRAV_ST3(sg[k].r1, w, w_r1);
+            NIF_ST3(sg[k].r0, w, w_r0);
+            NIF_ST3(sg[k].r1, w, w_r1);
             pt[0] = sg[k].r0.x; pt[1] = sg[k].r0.y; pt[2] = sg[k].r0.z;
             pt[3] = sg[k].r1.x; pt[4] = sg[k].r1.y; pt[5] = sg[k].r1.z;
             if (!(Q_FINITE(sg[k].r0.x) && Q_FINITE(sg[k].r0.y) && Q_FINITE(sg[k].r0.z) &&
@@ -161,8 +161,8 @@ __kernel void query_advance(const int m, __global const int *rows,
             w_voxel[w] = -1;
             w_t0[w] = 0.0f;
             w_t1[w] = 0.0f;
-            TRAV_ST3((float3)(0.0f), w, w_r0);
-            TRAV_ST3((float3)(0.0f), w, w_r1);
+            NIF_ST3((float3)(0.0f), w, w_r0);
+            NIF_ST3((float3)(0.0f), w, w_r1);
             pt[0] = 0.0f; pt[1] = 0.0f; pt[2] = 0.0f;
             pt[3] = 0.0f; pt[4] = 0.0f; pt[5] = 0.0f;
         }

@@ -22,11 +22,7 @@
 #define WT_HAVE_FP64 1
 #endif
 
-
-/* selects, not fmin/fmax: PoCL 3.0 does not inline those builtins */
-#define TRI_MIN3(a, b) (float3)((a).x < (b).x ? (a).x : (b).x, (a).y < (b).y ? (a).y : (b).y, (a).z < (b).z ? (a).z : (b).z)
-#define TRI_MAX3(a, b) (float3)((a).x > (b).x ? (a).x : (b).x, (a).y > (b).y ? (a).y : (b).y, (a).z > (b).z ? (a).z : (b).z)
-
+#include "common.h"   /* NIF_MIN3/NIF_MAX3: selects, not fmin/fmax (PoCL 3.0 does not inline those) */
 #include "watertight.h"
 
 typedef struct {
@@ -68,9 +64,9 @@ __kernel void tri_bounds(__global const float *verts, __global const int *faces,
     if (f >= nfaces) return;
     const int3 ix = vload3(f, faces);
     const float3 a = vload3(ix.x, verts), b = vload3(ix.y, verts), c = vload3(ix.z, verts);
-    const float3 ab_lo = TRI_MIN3(a, b), ab_hi = TRI_MAX3(a, b);
-    vstore3(TRI_MIN3(ab_lo, c), f, lowers);
-    vstore3(TRI_MAX3(ab_hi, c), f, uppers);
+    const float3 ab_lo = NIF_MIN3(a, b), ab_hi = NIF_MAX3(a, b);
+    vstore3(NIF_MIN3(ab_lo, c), f, lowers);
+    vstore3(NIF_MAX3(ab_hi, c), f, uppers);
 }
 
 /* Triangles in leaf order: tris[3j+k] = vertex k of triangle order[j]. */

@@ -40,14 +40,14 @@ __kernel void voxel_boxes(__global const float *corners, const int N, const int 
     const int v = get_global_id(0);
     if (v >= N) return;
     __global const float *p = corners + ((size_t)pose * (size_t)N + (size_t)v) * 24;
-    float3 lo = TRAV_LD3(0, p), hi = lo;
+    float3 lo = NIF_LD3(0, p), hi = lo;
     for (int c = 1; c < 8; ++c) {
-        const float3 q = TRAV_LD3(c, p);
-        lo = (float3)(TRAV_MIN(lo.x, q.x), TRAV_MIN(lo.y, q.y), TRAV_MIN(lo.z, q.z));
-        hi = (float3)(TRAV_MAX(hi.x, q.x), TRAV_MAX(hi.y, q.y), TRAV_MAX(hi.z, q.z));
+        const float3 q = NIF_LD3(c, p);
+        lo = (float3)(NIF_MIN(lo.x, q.x), NIF_MIN(lo.y, q.y), NIF_MIN(lo.z, q.z));
+        hi = (float3)(NIF_MAX(hi.x, q.x), NIF_MAX(hi.y, q.y), NIF_MAX(hi.z, q.z));
     }
-    TRAV_ST3(lo, v, lowers);
-    TRAV_ST3(hi, v, uppers);
+    NIF_ST3(lo, v, lowers);
+    NIF_ST3(hi, v, uppers);
 }
 
 /* The child-box records of one pose's BVH (nodes: cl/bvh.cl layout) for trav_closest, into
@@ -147,7 +147,7 @@ __kernel void traverse(const int nrays, const int S, const int max_steps, const 
     __global const float4 *pb = packed + (size_t)pose * (size_t)(TRAV_PACK_STRIDE * (N - 1));
     const float tmin = tmins[i * tmin_stride];
     const float tmax = tmaxs[i * tmax_stride];
-    const TRay r = trav_setup(TRAV_LD3(i, origins), TRAV_LD3(i, dirs), tmax);
+    const TRay r = trav_setup(NIF_LD3(i, origins), NIF_LD3(i, dirs), tmax);
 
     TState s;
     trav_state_start(&s, tmin);
@@ -159,7 +159,7 @@ __kernel void traverse(const int nrays, const int S, const int max_steps, const 
             s.phase = 1;
             s.ce = in_st[i];
             s.ct0 = in_stt[i];
-            s.cr = TRAV_LD3(i, in_sr);
+            s.cr = NIF_LD3(i, in_sr);
         }
     }
     int count = 0;
@@ -180,8 +180,8 @@ __kernel void traverse(const int nrays, const int S, const int max_steps, const 
         o_voxel[k] = sg.voxel;
         o_t0[k] = sg.t0;
         o_t1[k] = sg.t1;
-        TRAV_ST3(sg.r0, k, o_r0);
-        TRAV_ST3(sg.r1, k, o_r1);
+        NIF_ST3(sg.r0, k, o_r0);
+        NIF_ST3(sg.r1, k, o_r1);
         o_entry[k] = (char)sg.entry;
         o_exit[k] = (char)sg.exit;
         ++count;
@@ -195,7 +195,7 @@ __kernel void traverse(const int nrays, const int S, const int max_steps, const 
     o_sv[i] = sv;
     o_st[i] = st;
     o_stt[i] = stt;
-    TRAV_ST3(sr, i, o_sr);
+    NIF_ST3(sr, i, o_sr);
 }
 
 /* The BVH queries a traversal made (cursors logged in qlog), and nothing else: for the
@@ -216,7 +216,7 @@ __kernel void replay_queries(const int nrays, const int N,
     __global const uchar *sb = skip + (size_t)pose * (size_t)N;
     __global const float4 *nb = nodes + (size_t)pose * (size_t)(2 * (2 * N - 1));
     __global const float4 *pb = packed + (size_t)pose * (size_t)(TRAV_PACK_STRIDE * (N - 1));
-    const TRay r = trav_setup(TRAV_LD3(i, origins), TRAV_LD3(i, dirs), tmaxs[i * tmax_stride]);
+    const TRay r = trav_setup(NIF_LD3(i, origins), NIF_LD3(i, dirs), tmaxs[i * tmax_stride]);
     const int m = nq[i] < qcap ? nq[i] : qcap;
     int sum = 0, bst = 0;
     for (int k = 0; k < m; ++k) {

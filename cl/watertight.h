@@ -1,5 +1,7 @@
 /* Watertight ray/triangle test (Woop, Benthin, Wald 2013), shared by cl/trace.cl (the exact
- * tracer) and cl/ground_truth.cl (rest chords against the voxels' triangles).
+ * tracer) and cl/ground_truth.cl (rest chords against the voxels' triangles); its ray set-up
+ * (WtRay, wt_setup) also serves cl/hexahedron.h, whose hex_shear/hex_tris run the same test
+ * on a voxel's 12 face triangles at once.
  * OpenCL C 1.2.  The including file sets `#pragma OPENCL FP_CONTRACT OFF` and, where the
  * device has cl_khr_fp64, enables it and defines WT_HAVE_FP64 before the include.
  *
@@ -16,12 +18,11 @@
 #ifndef NIF_CL_WATERTIGHT_H
 #define NIF_CL_WATERTIGHT_H
 
+#include "common.h"   /* NIF_ABS: a select, not fabs (PoCL 3.0 does not inline the builtin) */
+
 #ifndef WT_INLINE
 #define WT_INLINE inline
 #endif
-
-/* a select, not fabs: PoCL 3.0 does not inline the builtin */
-#define WT_ABS(x) ((x) < 0.0f ? -(x) : (x))
 
 typedef struct {
     float3 o;
@@ -36,7 +37,7 @@ inline WtRay wt_setup(const float3 o, const float3 d)
 {
     WtRay r;
     r.o = o;
-    const float ax = WT_ABS(d.x), ay = WT_ABS(d.y), az = WT_ABS(d.z);
+    const float ax = NIF_ABS(d.x), ay = NIF_ABS(d.y), az = NIF_ABS(d.z);
     const int kz = (ax >= ay) ? ((ax >= az) ? 0 : 2) : ((ay >= az) ? 1 : 2);
     int kx = kz + 1; if (kx == 3) kx = 0;
     int ky = kx + 1; if (ky == 3) ky = 0;
