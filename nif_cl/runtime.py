@@ -390,6 +390,10 @@ def build_program(q, filename: str, defines: Mapping | None = None,
 
 # --------------------------------------------------------------------------- launching
 
+#: ``Launcher(..., local_size=DRIVER_LOCAL)``: let the driver choose the work-group size
+DRIVER_LOCAL = "driver"
+
+
 class Launcher:
     """One kernel of a built :class:`Program`, launched over ``n`` work-items in 1-D.
 
@@ -400,6 +404,13 @@ class Launcher:
     ``round_up(max(n, 1), local)`` work-items (kernels check ``gid < n``) and returns the
     ``cl.Event``.  Setting the arguments and enqueueing happen under the kernel's
     :meth:`Program.launch_lock`, so launchers of one kernel may be used from several threads.
+    Arguments are anything ``cl.Kernel.set_args`` takes (buffers, NumPy scalars,
+    ``cl.LocalMemory``).
+
+    Extension: ``local_size=DRIVER_LOCAL`` (the string ``"driver"``) passes no work-group
+    size (``local_work_size = NULL``: the driver picks it) and enqueues exactly
+    ``max(n, 1)`` work-items; :attr:`local_size` is then ``None``.  (The Adam kernels use it
+    off the CPU, where they run one parameter per work-item.)
     """
 
     def __init__(self, program: Program, name: str, queue, local_size: int | None = None,
@@ -410,7 +421,12 @@ class Launcher:
         q = get_queue(queue)
         kmax = int(self.kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
                                                    q.device))
-        if local_size is None:
+        if isinstance(local_size, str):
+            if local_size != DRIVER_LOCAL:
+                raise ValueError(f"local_size must be an int, None or {DRIVER_LOCAL!r}, got "
+                                 f"{local_size!r}")
+            self.local_size = None
+        elif local_size is None:
             self.local_size = int(max(1, min(int(max_local), kmax,
                                              device_info(q).max_work_group_size)))
         else:
@@ -421,10 +437,13 @@ class Launcher:
 
     def __call__(self, queue, n: int, *args, wait_for=None) -> "cl.Event":
         ls = self.local_size
-        g = round_up(max(int(n), 1), ls)
+        if ls is None:   # DRIVER_LOCAL
+            g, local = max(int(n), 1), None
+        else:
+            g, local = round_up(max(int(n), 1), ls), (ls,)
         with self._lock:
             self.kernel.set_args(*args)
-            return cl.enqueue_nd_range_kernel(queue, self.kernel, (g,), (ls,),
+            return cl.enqueue_nd_range_kernel(queue, self.kernel, (g,), local,
                                               wait_for=wait_for)
 
 

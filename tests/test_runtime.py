@@ -132,3 +132,90 @@ def test_launcher_is_safe_from_threads(queue):
     for t in ts:
         t.join()
     assert not bad
+
+
+def test_launcher_driver_local(queue):
+    """``local_size=DRIVER_LOCAL``: no work-group size, exactly ``max(n, 1)`` work-items."""
+    prg = runtime.build_program(queue, "selftest.cl", {"SCALE": 2.0, "OFFSET": 1.0})
+    k = runtime.Launcher(prg, "affine", queue, local_size=runtime.DRIVER_LOCAL)
+    assert k.local_size is None
+    x = np.arange(101, dtype=np.float32)
+    xd = cla.to_device(queue, x)
+    yd = cla.zeros_like(xd)
+    k(queue, x.size, xd.data, yd.data, np.int32(x.size)).wait()
+    np.testing.assert_array_equal(yd.get(), 2 * x + 1)
+    with pytest.raises(ValueError, match="local_size must be"):
+        runtime.Launcher(prg, "affine", queue, local_size="auto")
+
+
+def _direct_launches(path):
+    """``(line, what)`` for every kernel launch in ``path`` that bypasses
+    :class:`nif_cl.runtime.Launcher`: ``enqueue_nd_range_kernel``, ``set_args``/``set_arg``,
+    ``cl.Kernel(...)``, and calls shaped like pyopencl's ``kernel(queue, global, local,
+    *args)``: a third argument that is a tuple literal, ``None`` or a name with "local" in
+    it, with a tuple literal or a call (``gsz(n)``) as second argument or a tuple third
+    (NumPy calls excepted).  A heuristic: a launch with both sizes in plain variables
+    would pass it."""
+    import ast
+
+    tree = ast.parse(path.read_text(), str(path))
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and node.attr in (
+                "enqueue_nd_range_kernel", "set_args", "set_arg"):
+            out.append((node.lineno, node.attr))
+        elif isinstance(node, ast.Name) and node.id == "enqueue_nd_range_kernel":
+            out.append((node.lineno, node.id))
+        elif isinstance(node, ast.Attribute) and node.attr == "Kernel" and \
+                isinstance(node.value, ast.Name) and node.value.id in ("cl", "pyopencl"):
+            out.append((node.lineno, "cl.Kernel"))
+        elif isinstance(node, ast.Call) and len(node.args) >= 3:
+            root = node.func
+            while isinstance(root, ast.Attribute):
+                root = root.value
+            if isinstance(root, ast.Name) and root.id in ("np", "numpy"):
+                continue
+            a1, a2 = node.args[1], node.args[2]
+            name2 = a2.attr if isinstance(a2, ast.Attribute) else getattr(a2, "id", "")
+            local = isinstance(a2, ast.Tuple) or (isinstance(a2, ast.Constant) and
+                                                  a2.value is None) or "local" in name2
+            if local and (isinstance(a1, (ast.Tuple, ast.Call)) or isinstance(a2, ast.Tuple)):
+                out.append((node.lineno, "kernel(queue, (global,), (local,), ...) call"))
+    return sorted(dict(reversed(out)).items())   # one entry a line
+
+
+def test_every_kernel_launch_goes_through_the_launcher():
+    """Issue 12: all of nif_cl's kernel launches go through ``runtime.Launcher`` (which
+    takes the kernel's launch lock, so launches are thread-safe); only runtime.py itself
+    enqueues kernels."""
+    from pathlib import Path
+
+    import nif_cl
+
+    pkg = Path(nif_cl.__file__).resolve().parent
+    bad = []
+    for path in sorted(pkg.rglob("*.py")):
+        if path == pkg / "runtime.py":
+            continue
+        for line, what in _direct_launches(path):
+            bad.append(f"{path.relative_to(pkg.parent)}:{line}: {what}")
+    assert not bad, ("kernel launches outside nif_cl/runtime.py (use runtime.Launcher, "
+                     "which sets the arguments and enqueues under the kernel's launch "
+                     "lock):\n  " + "\n  ".join(bad))
+
+
+def test_direct_launch_check_catches_the_old_forms(tmp_path):
+    src = tmp_path / "old.py"
+    src.write_text(
+        "import numpy as np\n"
+        "def f(cl, q, k, g, ls, a):\n"
+        "    k(q, (g,), (ls,), a)\n"
+        "    k(q, (g,), None, a)\n"
+        "    k.set_args(a)\n"
+        "    cl.enqueue_nd_range_kernel(q, k, (g,), (ls,))\n"
+        "    np.where(a, (1, 2), (3, 4))\n"
+        "    k(q, g, a, wait_for=None)\n"
+        "    k(q, (g,), self._local, a)\n"
+        "    k(q, gsz(g), (ls,), a)\n"
+        "    cla.empty(q, (g, 3), np.float32)\n")
+    assert sorted(ln for ln, _ in _direct_launches(src)) == [3, 4, 5, 6, 9, 10]

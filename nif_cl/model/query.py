@@ -106,12 +106,12 @@ class QueryEngine:
         if force_float:
             defines["QUERY_FORCE_FLOAT"] = 1
         prg = runtime.build_program(q, "query.cl", defines)
-        self._k_init = prg.kernel("query_init")
-        self._k_adv = prg.kernel("query_advance")
-        self._k_dec = prg.kernel("query_decide")
-        kmax = min(k.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, q.device)
-                   for k in (self._k_init, self._k_adv, self._k_dec))
-        self.local_size = int(max(1, min(int(local_size), kmax, info.max_work_group_size)))
+        # one work-group size for the three kernels: local_size clamped to all their limits
+        names = ("query_init", "query_advance", "query_decide")
+        self.local_size = min(runtime.Launcher(prg, k, q, max_local=int(local_size)).local_size
+                              for k in names)
+        self._k_init, self._k_adv, self._k_dec = (
+            runtime.Launcher(prg, k, q, local_size=self.local_size) for k in names)
         self._device_net = (getattr(field, "queue", None) is q
                             and hasattr(field, "enqueue_infer_into"))
         self.chunk = self.default_chunk() if chunk is None else int(chunk)
@@ -236,9 +236,7 @@ class QueryEngine:
         keep += [cl.enqueue_copy(q, b[name].data, h, is_blocking=False)
                  for name, h in zip(("o", "d", "tmin32", "tmax32", "tmin", "tmax"), list(keep))]
         cl.enqueue_fill_buffer(q, b["counters"].data, np.int32(0), 0, 16)
-        ls = self.local_size
-        gsz = lambda m: (runtime.round_up(max(m, 1), ls),)   # noqa: E731
-        self._k_init(q, gsz(n), (ls,), np.int32(n), b["rows"].data, b["tmin32"].data,
+        self._k_init(q, n, np.int32(n), b["rows"].data, b["tmin32"].data,
                      b["st_i"].data, b["st_f"].data, b["hit"].data, b["t"].data,
                      b["normal"].data, b["albedo"].data, b["material"].data)
         rows, nxt = b["rows"], b["rows2"]
@@ -250,7 +248,7 @@ class QueryEngine:
         while m > 0:
             ta = time.perf_counter()
             cl.enqueue_fill_buffer(q, b["counters"].data, np.int32(0), 0, 8)
-            self._k_adv(q, gsz(m), (ls,), np.int32(m), rows.data, np.int32(tr.max_steps),
+            self._k_adv(q, m, np.int32(m), rows.data, np.int32(tr.max_steps),
                         np.int32(N), np.int32(Rres), tr._d_corners.data, tr._d_nbr.data,
                         tr._d_occ.data, tr._d_skip.data, tr._d_nodes.data, tr._d_packed.data,
                         b["o"].data, b["d"].data, b["tmax32"].data, b["st_i"].data,
@@ -277,7 +275,7 @@ class QueryEngine:
             if profile:
                 q.finish()
             tc = time.perf_counter()
-            self._k_dec(q, gsz(w), (ls,), np.int32(w), b["w_ray"].data, nxt.data,
+            self._k_dec(q, w, np.int32(w), b["w_ray"].data, nxt.data,
                         b["counters"].data, b["nonfinite"].data, b["st_i"].data,
                         b["w_voxel"].data, b["w_t0"].data, b["w_t1"].data, b["w_r0"].data,
                         b["w_r1"].data, b["w_n"].data, b["net"].data, np.int32(n_out),

@@ -339,15 +339,19 @@ class Encoding:
         self.program = runtime.build_program(self.queue, "encoding.cl", dict(defs, VEC=self.vector_width))
         self.program_bwd = runtime.build_program(self.queue, "encoding.cl",
                                                  dict(defs, VEC=self.backward_vector_width))
-        self._k_fwd = self.program.kernel("encode_forward")
-        self._k_bwd_atomic = self.program_bwd.kernel("encode_backward_atomic")
-        self._k_bwd_private = self.program_bwd.kernel("encode_backward_private")
-        self._k_reduce = self.program_bwd.kernel("reduce_copies")
-        self._k_flags = self.program.kernel("write_flags")
         ls = self.DEFAULT_LOCAL_SIZE if local_size is None else int(local_size)
         if ls < 1:
             raise ValueError(f"local_size must be >= 1, got {local_size!r}")
-        self.local_size = min(ls, self.info.max_work_group_size)
+        self.local_size = ls = min(ls, self.info.max_work_group_size)
+        q = self.queue
+        self._k_fwd = runtime.Launcher(self.program, "encode_forward", q, local_size=ls)
+        self._k_bwd_atomic = runtime.Launcher(self.program_bwd, "encode_backward_atomic", q,
+                                              local_size=ls)
+        # the private-copies backward and its reduction: one work-item per work-group
+        self._k_bwd_private = runtime.Launcher(self.program_bwd, "encode_backward_private", q,
+                                               local_size=1)
+        self._k_reduce = runtime.Launcher(self.program_bwd, "reduce_copies", q, local_size=1)
+        self._k_flags = runtime.Launcher(self.program, "write_flags", q, local_size=ls)
         self.n_copies = max(1, self.info.compute_units)
         self._scratch = None
         self._dummy_u8 = None
@@ -475,9 +479,8 @@ class Encoding:
         total = n * p
         if total == 0:
             return None
-        ls = self.local_size
         items = -(-total // self.vector_width)
-        return self._k_fwd(self.queue, (runtime.round_up(items, ls),), (ls,),
+        return self._k_fwd(self.queue, items,
                            pbuf, np.int32(offset), pts.data, vbuf.data, np.int32(has_v),
                            inp.data, np.int32(inp.shape[1]), np.int32(col),
                            np.int32(n), np.int32(p), wait_for=wait_for)
@@ -504,9 +507,8 @@ class Encoding:
         common = (pts.data, vbuf.data, np.int32(has_v), d.data, np.int32(d.shape[1]),
                   np.int32(col), np.int32(n), np.int32(p))
         if mode == "atomic":
-            ls = self.local_size
             items = -(-total // self.backward_vector_width)
-            return self._k_bwd_atomic(q, (runtime.round_up(items, ls),), (ls,),
+            return self._k_bwd_atomic(q, items,
                                       gbuf, np.int32(offset), *common, wait_for=wait_for)
         copies = max(1, min(self.n_copies, -(-total // self.backward_vector_width)))
         nt = self.n_params
@@ -515,7 +517,7 @@ class Encoding:
         if copies > 1:
             evs.append(cl.enqueue_fill_buffer(q, scratch, np.float32(0), 0,
                                               4 * nt * (copies - 1), wait_for=wait_for))
-        ev = self._k_bwd_private(q, (copies,), (1,), gbuf, np.int32(offset), scratch,
+        ev = self._k_bwd_private(q, copies, gbuf, np.int32(offset), scratch,
                                  np.int32(nt), *common, wait_for=evs or None)
         if copies == 1:
             return ev
@@ -523,7 +525,7 @@ class Encoding:
         chunk = -(-nt // nw)
         chunk = -(-chunk // 16) * 16
         nw = -(-nt // chunk)
-        return self._k_reduce(q, (nw,), (1,), gbuf, np.int32(offset), scratch, np.int32(nt),
+        return self._k_reduce(q, nw, gbuf, np.int32(offset), scratch, np.int32(nt),
                               np.int32(copies - 1), np.int32(chunk), wait_for=[ev])
 
     def _scratch_buffer(self, n_extra):
@@ -551,8 +553,7 @@ class Encoding:
         inp = self._matrix(inputs, "inputs", n, col, k)
         if n * k == 0:
             return None
-        ls = self.local_size
-        return self._k_flags(self.queue, (runtime.round_up(n * k, ls),), (ls,), v.data,
+        return self._k_flags(self.queue, n * k, v.data,
                              np.int32(k), inp.data, np.int32(inp.shape[1]), np.int32(col),
                              np.int32(n), wait_for=wait_for)
 

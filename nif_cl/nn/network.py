@@ -334,11 +334,13 @@ class Network:
         if self._infer_prg is None:
             defs = dict(self.config.defines(), MLP_ROWS=self.infer_rows)
             prg = runtime.build_program(self.queue, "mlp.cl", defs)
-            k = prg.kernel("mlp_infer")
             wg = self._infer_group_size or 64
-            wg = max(1, min(int(wg), self._max_wg(k), self.device.max_work_group_size))
-            kp = prg.kernel("mlp_pack")
-            self._infer_prg = (prg, k, wg, kp, max(1, min(64, self._max_wg(kp))))
+            wg = max(1, min(int(wg), self._max_wg(prg.kernel("mlp_infer")),
+                            self.device.max_work_group_size))
+            pk_wg = max(1, min(64, self._max_wg(prg.kernel("mlp_pack"))))
+            k = runtime.Launcher(prg, "mlp_infer", self.queue, local_size=wg)
+            kp = runtime.Launcher(prg, "mlp_pack", self.queue, local_size=pk_wg)
+            self._infer_prg = (prg, k, wg, kp, pk_wg)
         return self._infer_prg
 
     def packed_sizes(self) -> tuple:
@@ -352,11 +354,12 @@ class Network:
         pk_train = pk_infer + c.n_out * w + w * n_in_pad + (h - 1) * w * w
         return pk_infer, pk_train
 
-    def _pack(self, kp, pk_wg, pbuf, offset, n_pack, wait_for=None):
+    def _pack(self, kp, pbuf, offset, n_pack, wait_for=None):
+        """Launch the ``mlp_pack`` launcher ``kp`` (its work-group size is the tuned
+        ``pk_wg``) over ``n_pack`` floats; returns ``(packed, event)``."""
         packed = self._get_scratch("packed", self.packed_sizes()[1])
-        kp.set_args(pbuf, np.int32(offset), packed.data, np.int32(n_pack))
-        ev = cl.enqueue_nd_range_kernel(self.queue, kp, (runtime.round_up(n_pack, pk_wg),),
-                                        (pk_wg,), wait_for=wait_for)
+        ev = kp(self.queue, n_pack, pbuf, np.int32(offset), packed.data, np.int32(n_pack),
+                wait_for=wait_for)
         return packed, ev
 
     def local_bytes(self, tile: int) -> int:
@@ -405,11 +408,16 @@ class Network:
                                  f"{dev.device} (kernel limit {self._max_wg(k)} work-items, "
                                  f"{lm} B local)")
             tile //= 2
-        kernels = {name: prg.kernel(name) for name in
-                   ("mlp_pack", "mlp_prepare", "mlp_train", "mlp_reduce", "mlp_finalize")}
-        prep_wg = max(1, min(256, self._max_wg(kernels["mlp_prepare"]), dev.max_work_group_size))
-        red_wg = max(1, min(64, self._max_wg(kernels["mlp_reduce"])))
-        pk_wg = max(1, min(64, self._max_wg(kernels["mlp_pack"])))
+        prep_wg = max(1, min(256, self._max_wg(prg.kernel("mlp_prepare")),
+                             dev.max_work_group_size))
+        red_wg = max(1, min(64, self._max_wg(prg.kernel("mlp_reduce"))))
+        pk_wg = max(1, min(64, self._max_wg(prg.kernel("mlp_pack"))))
+        # launchers with the work-group sizes of train_step: pack pk_wg, prepare one group
+        # of prep_wg, train tile // rows, reduce red_wg, finalize a single work-item
+        sizes = {"mlp_pack": pk_wg, "mlp_prepare": prep_wg, "mlp_train": tile // rows,
+                 "mlp_reduce": red_wg, "mlp_finalize": 1}
+        kernels = {name: runtime.Launcher(prg, name, self.queue, local_size=ls)
+                   for name, ls in sizes.items()}
         hit = {"prg": prg, "tile": tile, "k": kernels, "prep_wg": prep_wg, "red_wg": red_wg,
                "pk_wg": pk_wg}
         self._train[key] = hit
@@ -459,9 +467,9 @@ class Network:
         prg, k, wg, kp, pk_wg = self._infer_program()
         items = -(-n // self.infer_rows)
         ev0 = cl.enqueue_fill_buffer(q, nbuf, np.int32(0), 0, 4, wait_for=wait_for)
-        packed, ev1 = self._pack(kp, pk_wg, pbuf, offset, self.packed_sizes()[0], [ev0])
-        k.set_args(packed.data, ibuf, np.int32(stride), np.int32(n), obuf, mbuf, nbuf)
-        cl.enqueue_nd_range_kernel(q, k, (runtime.round_up(items, wg),), (wg,), wait_for=[ev1])
+        packed, ev1 = self._pack(kp, pbuf, offset, self.packed_sizes()[0], [ev0])
+        k(q, items, packed.data, ibuf, np.int32(stride), np.int32(n), obuf, mbuf, nbuf,
+          wait_for=[ev1])
         return InferenceResult(outputs, material, nonfinite)
 
     # ------------------------------------------------------------------ training
@@ -546,29 +554,24 @@ class Network:
         partial_loss = self._get_scratch("partial_loss", groups * 8)
 
         i32 = np.int32
-        packed, ev = self._pack(ks["mlp_pack"], t["pk_wg"], pbuf, mlp_offset,
-                                self.packed_sizes()[1], wait_for)
-        kp = ks["mlp_prepare"]
+        packed, ev = self._pack(ks["mlp_pack"], pbuf, mlp_offset, self.packed_sizes()[1],
+                                wait_for)
         pw = t["prep_wg"]
-        kp.set_args(pbuf, i32(loss_offset), ibuf, i32(stride), tbuf, lbuf,
-                    wbuf, i32(has_w), i32(n), coef.data, flags.data, cl.LocalMemory(8 * pw))
-        ev = cl.enqueue_nd_range_kernel(q, kp, (pw,), (pw,), wait_for=[ev])
-        ktr = ks["mlp_train"]
-        ktr.set_args(packed.data, ibuf, i32(stride), tbuf, lbuf, wbuf, i32(has_w),
-                     i32(n), i32(n_tiles), coef.data, partial.data, partial_loss.data,
-                     dbuf, i32(ds), i32(1 if write_d_inputs else 0))
+        # one work-group of pw work-items
+        ev = ks["mlp_prepare"](q, pw, pbuf, i32(loss_offset), ibuf, i32(stride), tbuf, lbuf,
+                               wbuf, i32(has_w), i32(n), coef.data, flags.data,
+                               cl.LocalMemory(8 * pw), wait_for=[ev])
         wg = tile // self.train_rows
-        ev = cl.enqueue_nd_range_kernel(q, ktr, (groups * wg,), (wg,), wait_for=[ev])
-        kr = ks["mlp_reduce"]
-        rw = t["red_wg"]
-        kr.set_args(partial.data, i32(groups), gbuf, i32(mlp_offset), i32(int(accumulate)),
-                    flags.data)
-        ev = cl.enqueue_nd_range_kernel(q, kr, (runtime.round_up(np_mlp, rw),), (rw,),
-                                        wait_for=[ev])
-        kf = ks["mlp_finalize"]
-        kf.set_args(pbuf, i32(loss_offset), partial_loss.data, i32(groups), coef.data,
-                    flags.data, gbuf, i32(int(accumulate)), obuf)
-        cl.enqueue_nd_range_kernel(q, kf, (1,), (1,), wait_for=[ev])
+        # groups work-groups of wg work-items
+        ev = ks["mlp_train"](q, groups * wg, packed.data, ibuf, i32(stride), tbuf, lbuf, wbuf,
+                             i32(has_w), i32(n), i32(n_tiles), coef.data, partial.data,
+                             partial_loss.data, dbuf, i32(ds), i32(1 if write_d_inputs else 0),
+                             wait_for=[ev])
+        ev = ks["mlp_reduce"](q, np_mlp, partial.data, i32(groups), gbuf, i32(mlp_offset),
+                              i32(int(accumulate)), flags.data, wait_for=[ev])
+        ks["mlp_finalize"](q, 1, pbuf, i32(loss_offset), partial_loss.data, i32(groups),
+                           coef.data, flags.data, gbuf, i32(int(accumulate)), obuf,
+                           wait_for=[ev])
         return loss_out, d_inputs
 
     def train_tile(self, loss: Loss) -> int:

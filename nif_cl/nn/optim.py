@@ -166,8 +166,6 @@ class Adam:
         if self.n < 1:
             raise ValueError("the parameter layout is empty: nothing to optimize")
         prg = runtime.build_program(self.queue, "adam.cl")
-        self._k_check = prg.kernel("adam_check")
-        self._k_update = prg.kernel("adam_update")
         q = self.queue
         self.m = cla.zeros(q, self.n, np.float32)
         self.v = cla.zeros(q, self.n, np.float32)
@@ -193,8 +191,11 @@ class Adam:
         else:
             self._chunk = 1
         self._items = -(-self.n // self._chunk)
-        # CPU: one work-item per work-group, so the few chunk owners spread over the cores
-        self._local = (1,) if self.info.is_cpu else None
+        # CPU: one work-item per work-group, so the few chunk owners spread over the cores;
+        # elsewhere the driver picks the work-group size
+        local = 1 if self.info.is_cpu else runtime.DRIVER_LOCAL
+        self._k_check = runtime.Launcher(prg, "adam_check", q, local_size=local)
+        self._k_update = runtime.Launcher(prg, "adam_update", q, local_size=local)
         b1, b2 = float(self.config.beta1), float(self.config.beta2)
         self._consts = (np.float32(b1), np.float32(b2), np.float32(1.0 - b1), np.float32(1.0 - b2),
                         np.float32(math.log(b1) if b1 > 0 else -np.inf),
@@ -248,10 +249,10 @@ class Adam:
             raise OverflowError("step counter exceeds int32")
         lr = self.config.lr_at(k)
         q = self.queue
-        ev = self._k_check(q, (self._items,), self._local, gbuf, np.int32(self.n), lbuf,
+        ev = self._k_check(q, self._items, gbuf, np.int32(self.n), lbuf,
                            np.int32(has_loss), self._state.data, np.int32(k),
                            np.int32(self._chunk), wait_for=wait_for)
-        ev = self._k_update(q, (self._items,), self._local, pbuf, gbuf, self.m.data, self.v.data,
+        ev = self._k_update(q, self._items, pbuf, gbuf, self.m.data, self.v.data,
                             np.int32(self.n), self._state.data, np.int32(k), np.float32(lr),
                             *self._consts, self._seg_end.data, self._seg_wd.data,
                             np.int32(self._n_seg), np.int32(self._chunk), wait_for=[ev])
