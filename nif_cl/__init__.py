@@ -43,7 +43,7 @@ from .geometry import (  # noqa: F401
     load_mesh,
 )
 from .geometry.voxelize import voxelize  # noqa: F401  (the function; nif_cl._compat)
-from .rt import Bvh, TriangleTracer, trace_reference  # noqa: F401
+from .rt import Bvh, HitRecord, TriangleTracer, trace_reference  # noqa: F401
 from .nn import (  # noqa: F401
     Adam,
     Encoding,

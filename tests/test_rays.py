@@ -101,3 +101,30 @@ def test_model_huge_directions():
     assert (a["hit"] == b["hit"]).mean() >= 0.99
     both = a["hit"] & b["hit"]
     np.testing.assert_allclose(a["t"][both], b["t"][both], rtol=1e-6)
+
+
+def test_one_hit_record_for_tracer_and_model(queue):
+    """The exact tracer's and the model's closest-hit answers are the same record type
+    (dict access and attribute access), with the same shading entries."""
+    from nif_cl import data
+    from nif_cl.geometry import deform
+    from nif_cl.model.model import Model, preset
+    from nif_cl.rt.hits import SHADING_FIELDS, HitRecord
+    from nif_cl.rt.trace import trace_reference
+
+    mesh = data.load("default")
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=8), seed=0)
+    o = np.array([[0.5, 0.5, -1.0], [3.0, 3.0, 3.0]])
+    d = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    a = m.intersect(o, d, [0.2])
+    b = trace_reference(m.mesh, deform.Twist(), [0.2], o, d, queue=queue)
+    for rec in (a, b, m.trace(o, d, [0.2])):
+        assert isinstance(rec, HitRecord) and set(SHADING_FIELDS) <= set(rec)
+        assert rec.t is rec["t"] and rec.t.dtype == np.float64
+    assert not b.hit[1] and b.t[1] == np.inf and b.tri[1] == -1 and b.material[1] == -1
+    assert set(b) - set(a) == {"tri", "bary", "position"}
+    np.testing.assert_array_equal(m.trace(o, d, [0.2]).t, a.t)
+    with pytest.raises(AttributeError, match="no entry 'tri'"):
+        a.tri
+    r = HitRecord.misses(3, shade=False)
+    assert set(r) == {"hit", "t"} and not r.hit.any() and np.isinf(r.t).all()

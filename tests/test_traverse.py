@@ -655,7 +655,7 @@ def test_bad_arguments(voxel_grids):
         tr.traverse(o, d)
     with pytest.raises(ValueError, match="outside"):
         tr.traverse(o, d, pose_ids=np.array([0, 1, 2, 0]))
-    with pytest.raises(ValueError, match="tmax < tmin"):
+    with pytest.raises(ValueError, match="have a tmax that is NaN or below tmin"):
         tr.traverse(o, d, tmin=1.0, tmax=np.array([2, 0.5, 3, 4]), pose_ids=np.zeros(4, int))
     with pytest.raises(ValueError, match="max_segments"):
         Traverser(vox, max_segments=0)

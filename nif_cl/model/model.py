@@ -83,7 +83,9 @@ from ..nn.encoding import EncodingConfig
 from ..nn.field import FieldConfig, NeuralField
 from ..evaluation.images import atomic_path
 from ..nn.loss import LossConfig
-from ..rt.rays import check_interval, validate_rays
+from ..rt.hits import HitRecord
+from ..rt.rays import (FAR_ORIGIN_DIAGONALS, advance_far_origins, check_interval,
+                       padded_box, slab_entry, validate_rays)
 from ..geometry.mesh import Mesh, NormalizeTransform
 from ..nn.network import NetworkConfig
 from ..nn.params import ParameterLayout
@@ -449,11 +451,19 @@ class Model:
         t0, t1 = check_interval(tmin, tmax, n)
         return o, d, np.broadcast_to(t0, (n,)), np.broadcast_to(t1, (n,))
 
-    def trace(self, origins, directions, theta, tmin=0.0, tmax=np.inf, chunk=None) -> dict:
+    def intersect(self, origins, directions, theta, tmin=0.0, tmax=np.inf,
+                  chunk=None) -> HitRecord:
         """Closest hits of deformed-space rays at pose ``theta`` (module docstring).
 
-        Returns ``hit (n,) bool``, ``t (n,)`` (inf on a miss), ``normal (n,3)`` deformed unit
-        (0 on a miss), ``albedo (n,3)`` (0), ``material (n,) int32`` (−1)."""
+        Returns a :class:`~nif_cl.rt.hits.HitRecord` (the exact tracer's type): ``hit (n,)
+        bool``, ``t (n,)`` (inf on a miss), ``normal (n,3)`` deformed unit (0 on a miss),
+        ``albedo (n,3)`` (0), ``material (n,) int32`` (−1)."""
+        return self._query(origins, directions, theta, tmin, tmax, chunk, shade=True)
+
+    def trace(self, origins, directions, theta, tmin=0.0, tmax=np.inf,
+              chunk=None) -> HitRecord:
+        """The same as :meth:`intersect` (closest hit; embree/CONVENTIONS call it
+        ``intersect``, the any-hit query is :meth:`occluded`)."""
         return self._query(origins, directions, theta, tmin, tmax, chunk, shade=True)
 
     def occluded(self, origins, directions, theta, tmin=0.0, tmax=np.inf,
@@ -501,20 +511,9 @@ class Model:
         """This pose's deformed-corner box padded by one diagonal: ``(lo, hi, centre,
         diagonal)``; nothing occupied lies outside it."""
         vc = self._vc.reshape(-1, 3)
-        lo, hi = vc.min(axis=0), vc.max(axis=0)
-        diag = float(np.linalg.norm(hi - lo)) + 1e-12
-        return lo - diag, hi + diag, 0.5 * (lo + hi), diag
+        return padded_box(vc.min(axis=0), vc.max(axis=0))
 
-    @staticmethod
-    def _slab_entry(plo, phi, o, d):
-        """``(t_near, t_far)`` of rays ``o + t d`` through the box ``[plo, phi]`` (float64;
-        ``t_near > t_far``: the box is missed)."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / d
-            ta, tb = (plo - o) * inv, (phi - o) * inv
-        ta = np.where(np.isnan(ta), -np.inf, ta)      # parallel to a slab and on its plane
-        tb = np.where(np.isnan(tb), -np.inf, tb)
-        return np.minimum(ta, tb).max(axis=1), np.maximum(ta, tb).min(axis=1)
+    _slab_entry = staticmethod(slab_entry)
 
     def _start_at_tmin(self, o, d, t0, t1):
         """Rays with ``tmin < 0`` start where their interval meets the padded box
@@ -541,33 +540,16 @@ class Model:
         return o + back[:, None] * d, t0, t1, back
 
     #: a ray whose origin is farther than this many bounding-box diagonals from the deformed
-    #: grid's box is advanced (see :meth:`_advance_far_origins`)
-    FAR_ORIGIN_DIAGONALS = 4.0
+    #: grid's box is advanced (:func:`nif_cl.rt.rays.advance_far_origins`)
+    FAR_ORIGIN_DIAGONALS = FAR_ORIGIN_DIAGONALS
 
     def _advance_far_origins(self, o, d, t0, t1):
-        """Move far ray origins up to the deformed grid's bounds, in float64.
-
-        The traversal's float32 tolerance grows with ``|o|`` (it must cover the rounding of
-        ``o + t d``), so a ray from 1000 units away sees a third of a voxel of slack and one
-        from 10^4 units misses everything.  A ray whose origin lies more than
-        ``FAR_ORIGIN_DIAGONALS`` box diagonals from the box of this pose's deformed voxel
-        corners (padded by one diagonal) starts instead at its entry into that padded box:
-        ``o' = o + s d``, ``(tmin, tmax) -> (max(tmin - s, 0), tmax - s)``, and ``s`` is
-        added back to the hits' ``t``.  Nothing occupied lies before the entry, so the answer
-        is the same ray's; near rays are not touched (bit-identical results).  Returns
-        ``(o, tmin, tmax, shift or None)``."""
-        plo, phi, c, diag = self._padded_box()
-        far = np.linalg.norm(o - c, axis=1) > (0.5 + self.FAR_ORIGIN_DIAGONALS) * diag
-        if not far.any():
-            return o, t0, t1, None
-        near_t = self._slab_entry(plo, phi, o[far], d[far])[0]
-        s = np.where(np.isfinite(near_t) & (near_t > 0.0), near_t, 0.0)
-        shift = np.zeros(o.shape[0])
-        shift[far] = s
-        o = o + shift[:, None] * d
-        t0 = np.maximum(np.broadcast_to(t0, shift.shape) - shift, 0.0)
-        t1 = np.maximum(np.broadcast_to(t1, shift.shape) - shift, t0)   # ends before: empty
-        return o, t0, t1, shift
+        """Move far ray origins up to the deformed grid's bounds, in float64
+        (:func:`nif_cl.rt.rays.advance_far_origins` with this pose's deformed-corner box).
+        Returns ``(o, tmin, tmax, shift or None)``."""
+        vc = self._vc.reshape(-1, 3)
+        return advance_far_origins(o, d, t0, t1, vc.min(axis=0), vc.max(axis=0),
+                                   self.FAR_ORIGIN_DIAGONALS)
 
     # ------------------------------------------------------------------ sizes
     @property

@@ -49,6 +49,7 @@ import pyopencl.array as cla
 
 from .. import runtime
 from ..nn.loss import N_HEAD_COLUMNS, OUTPUT_COLUMNS
+from ..rt.hits import HitRecord
 from ..rt.rays import prepare_rays
 from ..rt.traverse import STATUS_GUARD, STATUS_STACK
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
@@ -186,9 +187,10 @@ class QueryEngine:
         return int(sum(a.nbytes for a in self._b.values()))
 
     # ------------------------------------------------------------------ queries
-    def run(self, origins, directions, tmin, tmax, shade=True, profile=False) -> dict:
+    def run(self, origins, directions, tmin, tmax, shade=True, profile=False) -> HitRecord:
         """Query rays (float64 host arrays: ``origins, directions (n,3)``, unit directions,
-        ``tmin, tmax (n,)``) in the traverser's pose.  Returns host arrays ``hit (n,) bool``,
+        ``tmin, tmax (n,)``) in the traverser's pose.  Returns a
+        :class:`~nif_cl.rt.hits.HitRecord` of host arrays ``hit (n,) bool``,
         ``t (n,)`` float64 (inf on a miss), and with ``shade`` ``normal (n,3)`` (0 on a miss),
         ``albedo (n,3)`` (0), ``material (n,) int32`` (−1); :attr:`last_stats` holds
         ``rays``, ``chunks``, ``iterations``, ``windows`` (window rows inferred: rays whose
@@ -203,10 +205,7 @@ class QueryEngine:
         n = o.shape[0]
         t0 = np.broadcast_to(np.asarray(tmin, dtype=np.float64), (n,))
         t1 = np.broadcast_to(np.asarray(tmax, dtype=np.float64), (n,))
-        out = {"hit": np.zeros(n, bool), "t": np.full(n, np.inf)}
-        if shade:
-            out.update(normal=np.zeros((n, 3)), albedo=np.zeros((n, 3)),
-                       material=np.full(n, -1, np.int32))
+        out = HitRecord.misses(n, shade)
         st = dict(rays=int(n), chunks=0, iterations=0, windows=0, guard=0,
                   advance_s=0.0, network_s=0.0, decide_s=0.0)
         tt = time.perf_counter()

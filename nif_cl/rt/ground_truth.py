@@ -201,6 +201,11 @@ class GroundTruth:
         host["hit"] = host["hit"].astype(bool)
         for k in ("bary", "n_rest", "n_def"):
             host[k] = host[k].reshape(n, 3)
+        if segments.t_shift is not None:
+            # far rays were traced from advanced origins (Segments.t_shift): t along the
+            # caller's ray, in float64 (D and D_rest are window-relative: unchanged)
+            host["t"] = np.where(host["hit"], host["t"].astype(np.float64) + segments.t_shift,
+                                 host["t"].astype(np.float64))
         if albedo:
             t1 = time.perf_counter()
             host["albedo"] = self.mesh.albedo_at(host["tri"].astype(np.int64),

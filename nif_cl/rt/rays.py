@@ -9,12 +9,25 @@
 * :func:`prepare_rays` — validated rays converted for the kernels: unit float32 directions
   (normalized in float64, a direction so small that its squared length would underflow is
   first scaled by its largest component), float32 origins and intervals with their strides.
+* :func:`advance_far_origins` — the far-origin rule: the kernels work in float32, whose
+  rounding of ``o + t d`` grows with ``|o|`` (a ray from 1000 units away sees a third of a
+  voxel of slack, one from 10^4 units misses everything).  A ray whose origin is farther than
+  :data:`FAR_ORIGIN_DIAGONALS` box diagonals from the box of what it can hit starts instead
+  at its entry into that box padded by one diagonal, in float64; the shift is added back to
+  its answers' ``t``.  Nothing occupied lies before the entry, so the answer is the same
+  ray's; near rays are not touched (bit-identical results).  ``Model.trace``/``occluded``
+  and ``Traverser.traverse`` (hence the linearized ground truth) use it.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["validate_rays", "check_interval", "prepare_rays"]
+__all__ = ["validate_rays", "check_interval", "prepare_rays", "unit_directions",
+           "padded_box", "slab_entry", "advance_far_origins", "FAR_ORIGIN_DIAGONALS"]
+
+#: a ray whose origin is farther than this many box diagonals from the box of what it can
+#: hit (padded by one diagonal) is advanced to its entry into that padded box
+FAR_ORIGIN_DIAGONALS = 4.0
 
 
 def validate_rays(origins, directions):
@@ -123,3 +136,74 @@ def _interval_arg(v, n, name):
     if n == 0:
         return np.zeros(1, dtype=np.float32), 0
     return np.ascontiguousarray(a, dtype=np.float32), 1
+
+
+def unit_directions(d, ss=None):
+    """Unit float64 directions, normalized as :func:`prepare_rays` does (``ss``: the squared
+    lengths :func:`validate_rays` returned, or None for the scaled path)."""
+    d = np.asarray(d, dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore", under="ignore"):
+        if ss is not None:
+            return d / np.sqrt(ss)[:, None]
+        d1 = d / np.abs(d).max(axis=1)[:, None]
+        return d1 / np.sqrt(np.einsum("ij,ij->i", d1, d1))[:, None]
+
+
+def padded_box(lo, hi):
+    """The box ``[lo, hi]`` (``(3,)`` or ``(n, 3)``) padded by one diagonal on every side:
+    ``(plo, phi, centre, diagonal)``."""
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    if lo.ndim == 1:
+        diag = float(np.linalg.norm(hi - lo)) + 1e-12
+        return lo - diag, hi + diag, 0.5 * (lo + hi), diag
+    diag = np.linalg.norm(hi - lo, axis=1) + 1e-12
+    return lo - diag[:, None], hi + diag[:, None], 0.5 * (lo + hi), diag
+
+
+def slab_entry(plo, phi, o, d):
+    """``(t_near, t_far)`` of rays ``o + t d`` through the box ``[plo, phi]`` (float64;
+    ``t_near > t_far``: the box is missed)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        ta, tb = (plo - o) * inv, (phi - o) * inv
+    ta = np.where(np.isnan(ta), -np.inf, ta)      # parallel to a slab and on its plane
+    tb = np.where(np.isnan(tb), -np.inf, tb)
+    return np.minimum(ta, tb).max(axis=1), np.maximum(ta, tb).min(axis=1)
+
+
+def advance_far_origins(o, d, t0, t1, lo, hi, far_diagonals=FAR_ORIGIN_DIAGONALS,
+                        unit=True):
+    """The far-origin rule (module docstring) for float64 rays ``o, d (n, 3)`` with
+    intervals ``t0, t1`` (scalars or ``(n,)``) and the box ``[lo, hi]`` of what they can hit
+    (``(3,)``, or ``(n, 3)`` one per ray).  ``unit``: ``d`` is unit already; otherwise the far
+    rays' directions are normalized here (``t`` is then along the unit direction, as the
+    kernels count it).  Returns ``(o, t0, t1, shift)``: the advanced origins ``o + s d``,
+    the intervals ``(max(t0 - s, 0), max(t1 - s, ...))`` and ``s (n,)``; or the inputs and
+    ``None`` when no ray is far, or when a far ray is not a valid ray (NaN, zero direction:
+    :func:`validate_rays` then reports it on the caller's rays)."""
+    plo, phi, c, diag = padded_box(lo, hi)
+    with np.errstate(invalid="ignore", over="ignore"):
+        oc = o - c
+        far = np.einsum("ij,ij->i", oc, oc) > ((0.5 + far_diagonals) * diag) ** 2
+    if not far.any():
+        return o, t0, t1, None
+    if np.ndim(diag):
+        plo, phi = plo[far], phi[far]
+    df = d[far]
+    if not unit:
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            m = np.abs(df).max(axis=1)
+            df = df / m[:, None]
+            df = df / np.linalg.norm(df, axis=1)[:, None]
+        if not (np.isfinite(df).all() and np.isfinite(o[far]).all()):
+            return o, t0, t1, None
+    near_t = slab_entry(plo, phi, o[far], df)[0]
+    s = np.where(np.isfinite(near_t) & (near_t > 0.0), near_t, 0.0)
+    shift = np.zeros(o.shape[0])
+    shift[far] = s
+    o = np.array(o, dtype=np.float64)
+    o[far] = o[far] + s[:, None] * df
+    t0 = np.maximum(np.broadcast_to(t0, shift.shape) - shift, 0.0)
+    t1 = np.maximum(np.broadcast_to(t1, shift.shape) - shift, t0)   # ends before: empty
+    return o, t0, t1, shift

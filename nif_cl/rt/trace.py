@@ -63,14 +63,14 @@ import math
 import time
 import weakref
 from collections import OrderedDict
-from dataclasses import dataclass
 
 import numpy as np
 import pyopencl.array as cla
 
 from .. import runtime
 from .bvh import Bvh, BvhStackOverflowError
-from .rays import check_interval, prepare_rays
+from .hits import HitRecord
+from .rays import advance_far_origins, check_interval, prepare_rays
 
 __all__ = ["TriangleTracer", "TraceResult", "trace_reference", "clear_tracer_cache",
            "BvhStackOverflowError"]
@@ -162,6 +162,7 @@ class TriangleTracer:
         v64 = _check_vertices(vertices)
         self.frame = _frame(v64)
         self.vertices32 = _to_frame32(v64, self.frame)
+        self._set_bounds()
         self.faces = _check_faces(faces, self.vertices32.shape[0])
         self.num_vertices = int(self.vertices32.shape[0])
         self.num_triangles = nf = int(self.faces.shape[0])
@@ -191,6 +192,12 @@ class TriangleTracer:
         self.num_refits = 0
         self.last_timings = {}
 
+    def _set_bounds(self):
+        """The frame-space box of the vertices (the far-origin rule's box), or None."""
+        v = self.vertices32
+        self._bounds = (v.min(axis=0).astype(np.float64), v.max(axis=0).astype(np.float64)) \
+            if v.shape[0] else None
+
     def _gather(self):
         nf = self.num_triangles
         self._k_gather(self.queue, nf, self._verts.data, self._faces.data, self.bvh.order.data,
@@ -206,6 +213,7 @@ class TriangleTracer:
         self.frame = _frame(v64)
         v32 = _to_frame32(v64, self.frame)
         self.vertices32 = v32
+        self._set_bounds()
         q = self.queue
         nf = self.num_triangles
         if self.num_vertices:
@@ -246,19 +254,28 @@ class TriangleTracer:
                 with np.errstate(over="ignore", invalid="ignore"):
                     o64 = (o64 - off) * s
             tmin, tmax = tmin * s, tmax * s
+        shift = None
+        if self._bounds is not None and o64.ndim == 2 and o64.shape[1] == 3:
+            d64 = np.asarray(directions, dtype=np.float64)
+            if d64.shape == o64.shape:
+                # far origins start near the mesh, in float64 (rays.advance_far_origins)
+                o2, tmn2, tmx2, shift = advance_far_origins(o64, d64, tmin, tmax,
+                                                            *self._bounds, unit=False)
+                if shift is not None:
+                    o64, tmin, tmax = o2, tmn2, tmx2
         o, d, tmn, smn, tmx, smx = prepare_rays(o64, directions, tmin, tmax)
         n = o.shape[0]
         q = self.queue
         t1 = time.perf_counter()
         if n == 0:
-            return n, None, t0, t1
+            return n, None, t0, t1, None
         bufs = [cla.to_device(q, x) for x in (o, d, tmn, tmx)]
         self._status.fill(0)
         dev_outs = [cla.empty(q, shape, dt) for shape, dt in outs(n)]
         kernel(q, n, self.bvh.nodes.data, np.int32(self.num_triangles), self._tris.data,
                bufs[0].data, bufs[1].data, bufs[2].data, np.int32(smn), bufs[3].data,
                np.int32(smx), np.int32(n), *[b.data for b in dev_outs], self._status.data)
-        return n, dev_outs, t0, t1
+        return n, dev_outs, t0, t1, shift
 
     def _finish(self, dev_outs, t0, t1):
         q = self.queue
@@ -274,25 +291,35 @@ class TriangleTracer:
                                         f"(BVH_STACK_SIZE={self.stack_size})")
         return host
 
-    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf):
-        """Closest hit per ray: ``t (n,) float32`` (inf on a miss), ``tri (n,) int32`` (-1),
-        ``bary (n, 3) float32`` (weights of the triangle's vertices 0, 1, 2; 0 on a miss)."""
+    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, t_dtype=np.float32):
+        """Closest hit per ray: ``t (n,) float32`` (inf on a miss; ``t_dtype=np.float64``:
+        float64, which keeps far rays' distances exact to float32 rounding of the part
+        traced), ``tri (n,) int32`` (-1), ``bary (n, 3) float32`` (weights of the triangle's
+        vertices 0, 1, 2; 0 on a miss).  Far ray origins are moved up to the mesh first
+        (:func:`nif_cl.rt.rays.advance_far_origins`)."""
+        if t_dtype not in (np.float32, np.float64):
+            raise ValueError(f"t_dtype must be np.float32 or np.float64, got {t_dtype!r}")
         self.bvh.check_usable()
-        n, outs, t0, t1 = self._launch(
+        n, outs, t0, t1, shift = self._launch(
             self._k_closest, origins, directions, tmin, tmax,
             lambda n: [((n,), np.float32), ((n,), np.int32), ((n, 3), np.float32)])
         if n == 0:
             return np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros((0, 3), np.float32)
         t, tri, bary = self._finish(outs, t0, t1)
         s = self.frame[1]
+        if shift is not None:
+            # t along the caller's ray: the far-origin shift added back in float64
+            t = np.where(tri >= 0, t.astype(np.float64) + shift, np.inf)
+            t = t / s if s != 1.0 else t
+            return (t if t_dtype == np.float64 else t.astype(np.float32)), tri, bary
         if s != 1.0:
             t = (t.astype(np.float64) / s).astype(np.float32)   # exact: s is a power of 2
-        return t, tri, bary
+        return (t.astype(np.float64) if t_dtype == np.float64 else t), tri, bary
 
     def occluded(self, origins, directions, tmin=0.0, tmax=np.inf):
         """Whether each ray hits any triangle in ``(tmin, tmax)``: bool ``(n,)``."""
         self.bvh.check_usable()
-        n, outs, t0, t1 = self._launch(self._k_any, origins, directions, tmin, tmax,
+        n, outs, t0, t1, _ = self._launch(self._k_any, origins, directions, tmin, tmax,
                                        lambda n: [((n,), np.uint8)])
         if n == 0:
             return np.zeros(0, bool)
@@ -321,26 +348,9 @@ class TriangleTracer:
 
 # =========================================================================== reference
 
-@dataclass
-class TraceResult:
-    """Exact answer for a batch of rays against the deformed mesh (misses: ``t = inf``,
-    ``hit = False``, ``tri = -1``, ``bary``/``normal``/``albedo``/``position`` zero,
-    ``material = -1``)."""
-
-    t: np.ndarray          # (n,) float32
-    hit: np.ndarray        # (n,) bool
-    tri: np.ndarray        # (n,) int32
-    bary: np.ndarray       # (n, 3) float32, weights of the face's vertices 0, 1, 2
-    normal: np.ndarray     # (n, 3) float64, unit deformed shading normal
-    albedo: np.ndarray     # (n, 3) float64
-    material: np.ndarray   # (n,) int32
-    position: np.ndarray   # (n, 3) float64, o + t d (d normalized)
-
-    def __getitem__(self, key):   # dict-style access too: res["t"]
-        return getattr(self, key)
-
-    def keys(self):
-        return ("t", "hit", "tri", "bary", "normal", "albedo", "material", "position")
+#: the exact tracer's answers are a :class:`~nif_cl.rt.hits.HitRecord` (the model's type
+#: too) with the extra entries ``tri``, ``bary`` and ``position``; the old name stays
+TraceResult = HitRecord
 
 
 _CACHE_MAX = 8
@@ -419,6 +429,9 @@ def trace_reference(mesh, deformation, theta, origins, directions, tmin=0.0, tma
 
     The tracer is cached per mesh object: consecutive poses of the same mesh *refit* the
     BVH (topology of the first pose traced); ``rebuild=True`` rebuilds it for this pose.
+
+    Returns a :class:`~nif_cl.rt.hits.HitRecord` (the model's type) with the extra entries
+    ``tri``, ``bary`` and ``position``; ``t`` is float64 (far rays keep their precision).
     """
     V = np.asarray(mesh.vertices, dtype=np.float64)
     F = np.asarray(mesh.faces)
@@ -430,7 +443,7 @@ def trace_reference(mesh, deformation, theta, origins, directions, tmin=0.0, tma
         raise ValueError(f"deformation.forward returned shape {Vd.shape}, expected {V.shape}")
     Fi = _check_faces(F, V.shape[0])
     tracer = _cached_tracer(mesh, _check_vertices(Vd), Fi, queue, rebuild)  # float64
-    t, tri, bary = tracer.intersect(origins, directions, tmin, tmax)
+    t, tri, bary = tracer.intersect(origins, directions, tmin, tmax, t_dtype=np.float64)
     n = t.shape[0]
     hit = tri >= 0
     normal = np.zeros((n, 3))
@@ -464,5 +477,5 @@ def trace_reference(mesh, deformation, theta, origins, directions, tmin=0.0, tma
         d = np.asarray(directions, dtype=np.float64)[hit]
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
         position[hit] = o + t[hit, None].astype(np.float64) * d
-    return TraceResult(t=t, hit=hit, tri=tri, bary=bary, normal=normal, albedo=albedo,
-                       material=material, position=position)
+    return HitRecord(hit=hit, t=t, normal=normal, albedo=albedo, material=material, tri=tri,
+                     bary=bary, position=position)

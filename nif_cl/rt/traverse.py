@@ -68,7 +68,7 @@ import pyopencl.array as cla
 
 from .. import runtime
 from .bvh import Bvh
-from .rays import prepare_rays
+from .rays import advance_far_origins, check_interval, prepare_rays, validate_rays
 from ..geometry.grid import InvertedVoxelsError
 # corner_dets is re-exported here (it lived in this module before nif_cl.geometry.topology)
 from ..geometry.topology import VoxelTopology, corner_dets, inverted_mask  # noqa: F401
@@ -99,8 +99,13 @@ class Segments:
                "n_queries", "n_steps", "state_voxel", "state_tri", "state_t", "state_r")
 
     def __init__(self, traverser, device, n, S, origins, directions, tmin, tmax, pose_ids,
-                 timing, qcap):
+                 timing, qcap, t_shift=None):
         self.traverser = traverser
+        #: ``(n,) float64`` distance each far ray was advanced by before tracing
+        #: (:func:`nif_cl.rt.rays.advance_far_origins`; ``origins``, ``tmin``/``tmax`` and
+        #: the segments' ``t0``/``t1`` are relative to the advanced origins), or None when no
+        #: ray was far
+        self.t_shift = t_shift
         self.pose_version = traverser._pose_version
         self.device = device
         self.n = int(n)
@@ -252,14 +257,16 @@ class Traverser:
         #: this traverser's buffers (the query engine's) must be built with them
         self.defines = dict(defines)
         self.program = runtime.build_program(q, "traverse.cl", defines)
-        self._k_trav = self.program.kernel("traverse")
-        self._k_boxes = self.program.kernel("voxel_boxes")
-        self._k_replay = self.program.kernel("replay_queries")
-        self._k_pack = self.program.kernel("pack_wide" if self.bvh_width == 4 else "pack_nodes")
-        info = runtime.device_info(q)
-        kmax = self._k_trav.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
-                                                q.device)
-        self.local_size = int(max(1, min(int(local_size), kmax, info.max_work_group_size)))
+        # the traversal's work-group size: local_size clamped to the kernel's and the
+        # device's limits; the replay runs with the same; boxes and packing with 64
+        self._k_trav = runtime.Launcher(self.program, "traverse", q, max_local=int(local_size))
+        self.local_size = self._k_trav.local_size
+        self._k_replay = runtime.Launcher(self.program, "replay_queries", q,
+                                          local_size=self.local_size)
+        self._k_boxes = runtime.Launcher(self.program, "voxel_boxes", q, local_size=64)
+        self._k_pack = runtime.Launcher(self.program,
+                                        "pack_wide" if self.bvh_width == 4 else "pack_nodes", q,
+                                        local_size=64)
         self._d_cids = cla.to_device(q, np.ascontiguousarray(self.cids.ravel()))
         self._d_nbr = cla.to_device(q, np.ascontiguousarray(self.face_neighbors.ravel()))
         self._d_occ = cla.to_device(q, np.ascontiguousarray(topo.occ4.ravel()))
@@ -368,12 +375,9 @@ class Traverser:
         # records (pack_nodes: 4 float4)
         self._d_packed = cla.empty(q, max(1, B * (32 if self.bvh_width == 4 else 16) * (N - 1)),
                                    np.float32)
-        ls = 64
-        g = runtime.round_up(N, ls)
-        gp = runtime.round_up(max(N - 1, 1), ls)
         t_refit = 0.0
         for b in range(B):
-            self._k_boxes(q, (g,), (ls,), self._d_corners.data, np.int32(N), np.int32(b),
+            self._k_boxes(q, N, self._d_corners.data, np.int32(N), np.int32(b),
                           self.bvh.lowers.data, self.bvh.uppers.data)
             if self.tree == "rebuild":
                 self.bvh.rebuild()          # synchronizes (host sort of the Morton codes)
@@ -386,30 +390,26 @@ class Traverser:
             cl.enqueue_copy(q, self._d_nodes.data, self.bvh.nodes.data, byte_count=per * 4,
                             dst_offset=b * per * 4)
             if N > 1:
-                self._k_pack(q, (gp,), (ls,), self.bvh.nodes.data, np.int32(N), np.int32(b),
+                self._k_pack(q, N - 1, self.bvh.nodes.data, np.int32(N), np.int32(b),
                              self._d_packed.data)
         q.finish()
         self.pose_update_ms = (time.perf_counter() - t0) * 1e3 / B
         self.refit_ms = t_refit if B == 1 else None
         self.n_poses = B
         self.thetas = th
+        # (B,3) boxes of each pose's deformed corners (the far-origin rule of _rays)
+        self._pose_bounds = (X.min(axis=1), X.max(axis=1))
         self.inverted = inv
         self._pose_version += 1
 
     # ----------------------------------------------------------------- rays
     def _rays(self, origins, directions, tmin, tmax, pose_ids):
-        o, d, t0, s0, t1, s1 = prepare_rays(origins, directions, tmin, tmax)
-        n = o.shape[0]
-        t0a = np.broadcast_to(t0, (n,)) if s0 == 0 else t0
-        t1a = np.broadcast_to(t1, (n,)) if s1 == 0 else t1
-        bad = ~np.isfinite(t0a)
-        if bad.any():
-            raise ValueError(f"{int(bad.sum())} rays have an infinite tmin (first index "
-                             f"{int(np.flatnonzero(bad)[0])})")
-        bad = ~(t1a >= t0a)
-        if bad.any():
-            raise ValueError(f"{int(bad.sum())} rays have tmax < tmin (first index "
-                             f"{int(np.flatnonzero(bad)[0])})")
+        o64 = np.asarray(origins, dtype=np.float64)
+        d64 = np.asarray(directions, dtype=np.float64)
+        if o64.ndim != 2 or o64.shape[1] != 3 or d64.shape != o64.shape:
+            validate_rays(o64, d64)                      # raises the shape error
+        n = o64.shape[0]
+        check_interval(tmin, tmax, n)
         if self.n_poses == 0:
             raise RuntimeError("no pose set: call set_pose/set_poses/set_grids first")
         if pose_ids is None:
@@ -428,7 +428,16 @@ class Traverser:
                 raise ValueError(f"{int(badp.sum())} pose ids outside [0, {self.n_poses}) "
                                  f"(first index {int(np.flatnonzero(badp)[0])})")
             p, sp = np.ascontiguousarray(pa, dtype=np.int32), 1
-        return o, d, t0, s0, t1, s1, p, sp
+        # far origins start at their entry into the padded box of their pose's deformed
+        # corners, in float64 (near rays: untouched, bit-identical)
+        lo, hi = self._pose_bounds[0][p], self._pose_bounds[1][p]
+        if sp == 0:
+            lo, hi = lo[0], hi[0]
+        o2, t0, t1, shift = advance_far_origins(o64, d64, tmin, tmax, lo, hi, unit=False)
+        if shift is None:
+            o2, t0, t1 = origins, tmin, tmax
+        o, d, t0, s0, t1, s1 = prepare_rays(o2, directions, t0, t1)
+        return o, d, t0, s0, t1, s1, p, sp, shift
 
     def traverse(self, origins, directions, tmin=0.0, tmax=np.inf, pose_ids=None, *,
                  resume=None, record_queries=0) -> Segments:
@@ -438,7 +447,8 @@ class Traverser:
         state, the others return nothing.  ``record_queries``: log the first that many BVH
         query cursors per ray for :meth:`replay_queries`."""
         q = self.queue
-        o, d, t0, s0, t1, s1, p, sp = self._rays(origins, directions, tmin, tmax, pose_ids)
+        o, d, t0, s0, t1, s1, p, sp, shift = self._rays(origins, directions, tmin, tmax,
+                                                        pose_ids)
         n = o.shape[0]
         S = self.max_segments
         if n == 0:
@@ -484,10 +494,9 @@ class Traverser:
         else:
             st = (np.int32(0), self._dummy_i.data, self._dummy_i.data, self._dummy_f.data,
                   self._dummy_f.data)
-        ls = self.local_size
         q.finish()
         tt = time.perf_counter()
-        self._k_trav(q, (runtime.round_up(n, ls),), (ls,),
+        self._k_trav(q, n,
                      np.int32(n), np.int32(S), np.int32(self.max_steps),
                      np.int32(self.n_occupied), np.int32(self.resolution),
                      self._d_corners.data, self._d_nbr.data,
@@ -506,7 +515,7 @@ class Traverser:
         pose_host = np.broadcast_to(p, (n,)) if sp == 0 else p
         t0h = np.broadcast_to(t0, (n,)) if s0 == 0 else t0
         t1h = np.broadcast_to(t1, (n,)) if s1 == 0 else t1
-        seg = Segments(self, dev, n, S, o, d, t0h, t1h, pose_host, timing, qcap)
+        seg = Segments(self, dev, n, S, o, d, t0h, t1h, pose_host, timing, qcap, shift)
         if int(seg.stack_overflow.sum()):
             raise RuntimeError(f"{int(seg.stack_overflow.sum())} rays overflowed the BVH "
                                "traversal stack (their segments are unreliable)")
@@ -523,12 +532,11 @@ class Traverser:
         dev = segments.device
         n = segments.n
         chk = cla.empty(q, n, np.int32)
-        ls = self.local_size
         sp = 0 if dev["pose"].size == 1 and n > 1 else 1
         s1 = 0 if dev["tmax"].size == 1 and n > 1 else 1
         q.finish()
         tt = time.perf_counter()
-        self._k_replay(q, (runtime.round_up(n, ls),), (ls,), np.int32(n),
+        self._k_replay(q, n, np.int32(n),
                        np.int32(self.n_occupied),
                        self._d_corners.data, self._d_skip.data,
                        self._d_nodes.data, self._d_packed.data, dev["origins"].data, dev["directions"].data,
