@@ -1,0 +1,193 @@
+"""Accuracy ablation (issue 10): one row per change, same seeds, same held-out poses.
+
+    python bench/ablation_accuracy.py                       # every row, quickstart budget
+    python bench/ablation_accuracy.py --rows baseline,cosine --steps 600   # a subset
+
+Each row trains the ``proposed`` preset on one scene and deformation (default: the bundled
+``default`` scene under ``twist``, R = 32, 2000 steps x 8192 rays, the quickstart budget)
+with one change, then measures it against the exact deformed mesh on held-out poses
+(``evaluate.sample_poses`` / ``sample_rays`` with the evaluation seed, so every row sees the
+same poses and rays):
+
+* per ray: normal error mean and p95 (degrees), distance MAE (voxels), hit accuracy, false
+  miss / false hit rates, albedo PSNR, material accuracy (``metrics.compare``), and the same
+  figures of the linearized ground truth alone (what the network is trained towards);
+* per image: a ``--image`` square render of one held-out pose against the exact mesh:
+  isolated holes per million hit pixels and the normal error p95
+  (``metrics.image_metrics``);
+* model bytes, query rays/s on the evaluation rays, training wall time.
+
+Writes ``bench/results/ablation_accuracy.json`` (``--out``) and prints a markdown table.
+Rows (``--rows``):
+
+* ``baseline``: the preset as it is;
+* ``cosine``: cosine learning-rate decay to 0 over the run (``OptimizerConfig.schedule``);
+* ``K2``: windows of 2 segments (``segments_per_query=2``);
+* ``grazing``: more secondary rays in training (``secondary_fraction`` 0.2 -> 0.35, outside-in
+  0.6 -> 0.45);
+* ``cosine+K2``: both.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
+
+from common import camera_for, cpu_info, make_family, write_json  # noqa: E402
+from nif_cl import data, runtime  # noqa: E402
+from nif_cl.evaluation import metrics  # noqa: E402
+from nif_cl.evaluation import evaluate as ev  # noqa: E402
+from nif_cl.evaluation import render  # noqa: E402
+from nif_cl.model.model import Model, preset  # noqa: E402
+from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
+from nif_cl.rt.trace import trace_reference  # noqa: E402
+from nif_cl.rt.traverse import Traverser  # noqa: E402
+from nif_cl.training.dataset import DatasetConfig  # noqa: E402
+from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
+
+ROWS = ("baseline", "cosine", "K2", "grazing", "cosine+K2")
+GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
+         "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
+
+
+def row_configs(name, resolution, steps):
+    cfg = preset("proposed", resolution=resolution)
+    ds = DatasetConfig()
+    parts = name.split("+")
+    for part in parts:
+        if part == "baseline":
+            continue
+        if part == "cosine":
+            opt = dataclasses.replace(cfg.field.optimizer, schedule="cosine", total_steps=steps)
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, optimizer=opt))
+        elif part == "K2":
+            cfg = dataclasses.replace(cfg, segments_per_query=2)
+        elif part == "grazing":
+            ds = dataclasses.replace(ds, outside_fraction=0.45, secondary_fraction=0.35)
+        else:
+            raise ValueError(f"unknown row part {part!r}; rows: {', '.join(ROWS)}")
+    return cfg, ds
+
+
+def p95(parts):
+    a = np.concatenate(parts)
+    return float(np.percentile(a, 95)) if a.size else float("nan")
+
+
+def angles(a, b):
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-300)
+    b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-300)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), (a * b).sum(1)))
+
+
+def measure(model, rest, poses, rays, image_size, q):
+    R = model.resolution
+    vox = model.voxels
+    trav = Traverser(vox, q)
+    gt = GroundTruth(vox, rest, q)
+    rows, ang_pred, ang_lin, t_query = [], [], [], 0.0
+    for th, (o, d, _) in zip(poses, rays):
+        t0 = time.perf_counter()
+        pred = model.trace(o, d, th)
+        t_query += time.perf_counter() - t0
+        ex = trace_reference(rest, model.deformation, th, o, d, queue=q)
+        trav.set_pose(model.deformation, th)
+        lin = ev.linearized_reference(trav, gt, o, d)
+        m_pred = metrics.compare(pred, ex, R)
+        m_lin = metrics.compare(lin, ex, R)
+        both = pred["hit"] & ex["hit"]
+        ang_pred.append(angles(pred["normal"][both], ex["normal"][both]))
+        lb = lin["hit"] & ex["hit"]
+        ang_lin.append(angles(lin["normal"][lb], ex["normal"][lb]))
+        rows.append((m_pred, m_lin))
+    keys = ("normal_deg", "distance_mae_voxels", "hit_accuracy", "false_miss_rate",
+            "false_hit_rate", "albedo_psnr", "material_accuracy")
+    out = {k: float(np.mean([r[0][k] for r in rows])) for k in keys}
+    out["normal_deg_p95"] = p95(ang_pred)
+    lin = {k: float(np.mean([r[1][k] for r in rows])) for k in keys}
+    lin["normal_deg_p95"] = p95(ang_lin)
+    n_rays = sum(len(r[0]) for r in rays)
+    out["query_rays_per_s"] = n_rays / t_query
+    # one image of the first held-out pose
+    cam = camera_for(vox, model.deformation, poses[:1], image_size)
+    img = render.render(model, cam, poses[0])
+    ref = render.render_reference(rest, model.deformation, poses[0], cam, queue=q)
+    im = render.image_metrics(img, ref)
+    out.update({f"image_{k}": v for k, v in im.items()})
+    out["isolated_holes_per_million"] = im["isolated_holes_per_million"]
+    return out, lin
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rows", default=",".join(ROWS))
+    ap.add_argument("--scene", default="default")
+    ap.add_argument("--deformation", default="twist")
+    ap.add_argument("--resolution", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch", type=int, default=8192)
+    ap.add_argument("--poses", type=int, default=8)
+    ap.add_argument("--rays", type=int, default=8192)
+    ap.add_argument("--image", type=int, default=384)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(HERE / "results" / "ablation_accuracy.json"))
+    args = ap.parse_args(argv)
+    out_path = Path(args.out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    if not (out_path.parent.is_dir() and (not out_path.exists() or out_path.is_file())):
+        raise SystemExit(f"cannot write {out_path}")
+    q = runtime.default_queue()
+    dev, cpu = runtime.device_name(q), cpu_info()
+    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical "
+          f"CPUs)", flush=True)
+    raw = data.load(args.scene)
+    fam = make_family(args.deformation)
+    results = {"settings": vars(args), "device": dev, "cpu": cpu, "goals": GOALS, "rows": {}}
+    if out_path.exists():
+        try:
+            old = json.loads(out_path.read_text())
+            if old.get("settings", {}).get("steps") == args.steps:
+                results["rows"] = old.get("rows", {})
+        except (OSError, ValueError):
+            pass
+    for name in [r.strip() for r in args.rows.split(",") if r.strip()]:
+        cfg, ds = row_configs(name, args.resolution, args.steps)
+        model = Model(raw, fam, cfg, queue=q, seed=args.seed)
+        t0 = time.perf_counter()
+        train(model, TrainConfig(steps=args.steps, batch_size=args.batch, seed=args.seed,
+                                 dataset=ds, progress=False))
+        train_s = time.perf_counter() - t0
+        rest = model.mesh
+        rng = np.random.default_rng(args.seed + 1000)
+        poses, _ = ev.sample_poses(fam, args.poses, rng, voxels=model.voxels)
+        rays = [ev.sample_rays(rest, fam, th, model.voxels, args.rays, rng) for th in poses]
+        m, lin = measure(model, rest, poses, rays, args.image, q)
+        m.update(train_s=train_s, model_bytes=int(model.nbytes))
+        results["rows"][name] = {"model": m, "linearized_alone": lin}
+        print(f"{name:>12}: normal {m['normal_deg']:.2f} (p95 {m['normal_deg_p95']:.1f}) deg, "
+              f"distance {m['distance_mae_voxels']:.3f} vox, hit {m['hit_accuracy']:.4f}, "
+              f"false miss {m['false_miss_rate']:.4f}, holes/M {m['isolated_holes_per_million']:.0f}"
+              f", albedo PSNR {m['albedo_psnr']:.1f}, {m['model_bytes'] / 1e3:.0f} KB, "
+              f"{m['query_rays_per_s'] / 1e3:.0f} k rays/s, train {train_s:.0f} s | linearized: "
+              f"normal {lin['normal_deg']:.2f}, hit {lin['hit_accuracy']:.4f}", flush=True)
+        write_json(results, out_path)
+    cols = ("normal_deg", "normal_deg_p95", "distance_mae_voxels", "hit_accuracy",
+            "false_miss_rate", "isolated_holes_per_million", "albedo_psnr", "model_bytes",
+            "query_rays_per_s")
+    print("\n| row | " + " | ".join(cols) + " |\n|" + "---|" * (len(cols) + 1))
+    for name, r in results["rows"].items():
+        print(f"| {name} | " + " | ".join(f"{r['model'][c]:.4g}" for c in cols) + " |")
+    print(f"wrote {out_path}")
+
+
+if __name__ == "__main__":
+    main()
