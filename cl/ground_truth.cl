@@ -1,4 +1,4 @@
-/* Linearized ground truth along traversal segments (DESIGN §7-8), one ray per work-item.
+/* Linearized ground truth along traversal segments (docs/design.md §7-8), one ray per work-item.
  * OpenCL C 1.2; builds bare.  Float64 twin and the rules: nif_cl/reference/ground_truth.py.
  *
  * Buffers (n rays with S slots, N occupied voxels, B poses, F mesh triangles)

@@ -1,4 +1,4 @@
-/* Exit-face traversal of deformed voxels (DESIGN §6), one ray per work-item: the kernels of
+/* Exit-face traversal of deformed voxels (docs/design.md §6), one ray per work-item: the kernels of
  * nif_cl.traverse.Traverser (the machinery is cl/hexahedron.h, shared with cl/query.cl).
  * OpenCL C 1.2; builds bare.  Float64 twin and the full statement of the rules:
  * nif_cl/reference/traverse.py (the docstring there is the specification; this file

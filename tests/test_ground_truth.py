@@ -162,7 +162,7 @@ def test_affine_pose_is_exact(scene):
     same = both & (res.tri == ex.tri)
     assert same.mean() > 0.99 * both.mean()
     # the exact tracer transforms each vertex normal by J^{-T}, normalizes, then interpolates;
-    # the ground truth interpolates the rest normal and then transforms (DESIGN §8).  Where the
+    # the ground truth interpolates the rest normal and then transforms (docs/design.md §8).  Where the
     # vertex normals of the triangle differ the two differ by a few degrees (normalizing
     # before vs after reweights them), so compare with the second rule applied to the exact
     # hit's barycentrics: float32 barycentrics (1e-5, grazing chords up to 1e-3 as in the

@@ -1,4 +1,4 @@
-"""Linearization error of the ground truth (DESIGN §7-8): the linearized answer (Traverser ->
+"""Linearization error of the ground truth (docs/design.md §7-8): the linearized answer (Traverser ->
 GroundTruth.compute: straight rest chords inside trilinear deformed voxels) against the
 exact answer (``trace_reference``: forward-deformed mesh vertices, traced exactly), for
 curved deformations, as the resolution R grows 16 -> 32 -> 64.  Seeded; PoCL; ~5 s.

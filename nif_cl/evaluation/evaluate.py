@@ -1,4 +1,4 @@
-"""Held-out-pose evaluation of a model against both references (DESIGN "Metrics").
+"""Held-out-pose evaluation of a model against both references (docs/design.md §14 "Metrics").
 
 ``evaluate(model, poses, n_rays, seed)`` draws held-out poses, makes rays of the dataset's
 kinds for each pose, asks the model (``model.trace``: traversal + encoding + MLP, the full
@@ -12,10 +12,10 @@ query) and compares with :func:`nif_cl.evaluation.metrics.compare` against
   error),
 
 per pose and as the mean over poses (:func:`nif_cl.evaluation.metrics.mean_over_poses`).  It also
-reports ``"linearized_vs_exact"`` (the linearization error alone, DESIGN §8: watch it shrink
+reports ``"linearized_vs_exact"`` (the linearization error alone, docs/design.md §8: watch it shrink
 as ``R`` grows), ``rays_per_s`` of ``model.trace`` and the device name.
 
-Choices made here where DESIGN and the issue are silent:
+Choices made here where docs/design.md and the issue are silent:
 
 * **Held-out poses.**  An integer ``poses`` draws that many poses uniformly from the
   deformation's parameter box with ``numpy.random.default_rng(SeedSequence([seed,

@@ -1,4 +1,4 @@
-"""Accuracy metrics, one definition everywhere (DESIGN "Metrics").
+"""Accuracy metrics, one definition everywhere (docs/design.md §14 "Metrics").
 
 A *query result* is a mapping with at least ``hit (n,) bool`` and, for hit rays, ``t (n,)``
 (deformed distance along the unit-length ray), ``normal (n,3)`` (deformed, unit),

@@ -3,12 +3,12 @@
 A :class:`DeformedGrid` is a :class:`~nif_cl.geometry.voxelize.VoxelGrid` (the rest voxels) plus a
 deformation ``f(x; θ)`` and one pose ``θ``.  The ``(R+1)^3`` rest corners ``(i,j,k)/R``
 are deformed with ``deformation.forward``; a deformed voxel is the hexahedron of its 8
-deformed corners (DESIGN §3–4).  What does not depend on the pose (corner tables, face
+deformed corners (docs/design.md §3–4).  What does not depend on the pose (corner tables, face
 triangles, face neighbours, rest corners) is the grid's
 :class:`~nif_cl.geometry.topology.VoxelTopology`, shared with the traverser; a DeformedGrid is
 that topology plus one pose.
 
-Choices made here where the paper and DESIGN are silent:
+Choices made here where the paper and docs/design.md are silent:
 
 * **Face triangles.**  Face ``f`` (``0:-x 1:+x 2:-y 3:+y 4:-z 5:+z``) is the quad of its 4
   corners in the cyclic order that is counter-clockwise seen from *outside* the voxel in
@@ -26,7 +26,7 @@ Choices made here where the paper and DESIGN are silent:
   At a corner the columns are ``R`` times the three voxel edges leaving that corner, so
   :attr:`corner_det` is ``R^3 · det(edges)``.
 * **Inversion.**  A voxel is inverted when ``corner_det ≤ 0`` at any of its 8 corners
-  (DESIGN §3), with ``corner_det`` in closed form
+  (docs/design.md §3), with ``corner_det`` in closed form
   (:func:`~nif_cl.geometry.topology.corner_dets`, the one determinant rule the traverser
   uses too).  This is the standard corner test; it does not prove the trilinear map is
   injective inside the voxel.  Construction raises :class:`InvertedVoxelsError` unless
@@ -37,7 +37,7 @@ Choices made here where the paper and DESIGN are silent:
 * **Rest point of an interior deformed point** (:meth:`rest_point`): Newton's method on the
   trilinear map of the voxel, started at the voxel centre; raises :class:`ValueError` when
   it does not converge.  (On face triangles the exact rest point is the barycentric one,
-  DESIGN §4; see :mod:`nif_cl.reference.hexahedron`.)
+  docs/design.md §4; see :mod:`nif_cl.reference.hexahedron`.)
 """
 from __future__ import annotations
 

@@ -11,14 +11,14 @@ the same hexahedra with the same arrays.
 The one corner-determinant rule lives here too: :func:`corner_dets` (the trilinear
 Jacobian determinant ``det(R·[e_u e_v e_w])`` at each of a voxel's 8 corners, closed form)
 and :func:`inverted_mask` (a voxel is inverted when that determinant is ``<= 0`` at any of
-its corners, DESIGN §3).
+its corners, docs/design.md §3).
 
 Indexing (CONVENTIONS "Coordinates and indexing"): global corner id
 ``(i*(R+1) + j)*(R+1) + k`` of lattice corner ``(i, j, k)``; local corner
 ``c = dx + 2*dy + 4*dz``; faces ``0:-x 1:+x 2:-y 3:+y 4:-z 5:+z``, face ``f`` of a voxel is
 face ``f^1`` of its neighbour.
 
-Choices made here where DESIGN and the issue are silent:
+Choices made here where docs/design.md and the issue are silent:
 
 * **Two corner numberings.**  ``corner_ids`` index the full ``(R+1)^3`` lattice
   (``rest_corners``: what :class:`DeformedGrid` deforms and exposes); ``cids`` index the

@@ -3,9 +3,9 @@
 A voxel ``(x, y, z)`` of a resolution-``R`` grid covers the closed box
 ``[x h, (x+1) h] × [y h, (y+1) h] × [z h, (z+1) h]`` with ``h = 1/R`` (CONVENTIONS.md).
 It is *occupied* when that closed box, grown by ``eps`` on every side, intersects a
-triangle of the mesh (DESIGN §2).
+triangle of the mesh (docs/design.md §2).
 
-Choices made here where the paper and DESIGN are silent:
+Choices made here where the paper and docs/design.md are silent:
 
 * **Exact test.** Triangle–box overlap is decided by the separating-axis theorem with
   Akenine-Möller's 13 axes (3 box normals, the triangle normal, 9 edge × box-axis cross

@@ -1,5 +1,5 @@
 """The query engine: rays in, hits out, with every per-ray state on the OpenCL device
-(DESIGN §9, §13).  :class:`QueryEngine` serves :meth:`nif_cl.model.Model.trace` and
+(docs/design.md §9, §13).  :class:`QueryEngine` serves :meth:`nif_cl.model.Model.trace` and
 :meth:`~nif_cl.model.Model.occluded`.
 
 A wavefront loop over the rays still undecided (``cl/query.cl``; float64 twin

@@ -1,4 +1,4 @@
-"""The input encoding ψ = φ∘γ (DESIGN §10, paper §2.3, Eq. 1) on the OpenCL device.
+"""The input encoding ψ = φ∘γ (docs/design.md §10, paper §2.3, Eq. 1) on the OpenCL device.
 
 γ — positional encoding
     ``2F+1`` 3-D points per input point, in this order: ``g = 0`` is ``x`` itself; for

@@ -1,6 +1,6 @@
 """NeuralField: the whole trainable model (encoding ψ + fused MLP + multi-task loss + Adam)
 over ONE flat parameter buffer, with host-friendly ``infer`` / ``train_step`` and a
-device-buffer fast path (DESIGN §9-§12).
+device-buffer fast path (docs/design.md §9-§12).
 
 Data flow of one sample (a query window of ``K`` segments, ``n_points = 2K`` rest points):
 

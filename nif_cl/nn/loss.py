@@ -1,4 +1,4 @@
-"""The multi-task loss with uncertainty weights (DESIGN §12, paper §2.4): config, targets
+"""The multi-task loss with uncertainty weights (docs/design.md §12, paper §2.4): config, targets
 layout and host glue.  The loss arithmetic itself runs inside the fused training kernel
 (``cl/mlp.cl``, driven by :meth:`nif_cl.nn.network.Network.train_step`); its float64 twin is
 :mod:`nif_cl.reference.loss`.

@@ -1,4 +1,4 @@
-"""The fused MLP (DESIGN §11): config, parameters, inference and the fused training step.
+"""The fused MLP (docs/design.md §11): config, parameters, inference and the fused training step.
 
 Kernels: ``cl/mlp.cl``; float64 twin: :mod:`nif_cl.reference.mlp`; the loss it trains
 with: :mod:`nif_cl.nn.loss`.
@@ -19,7 +19,7 @@ col   head                   activation
 8..   material logits (M)    none (softmax cross-entropy in the loss; argmax at inference)
 ====  =====================  =========================================================
 
-Choices where the paper and DESIGN are silent:
+Choices where the paper and docs/design.md are silent:
 
 * **Biases**: off by default (``bias=False``, as tiny-cuda-nn's fully fused MLP and LSNIF);
   with ``bias=True`` every layer has one, initialized to 0, in their own parameter block

@@ -1,4 +1,4 @@
-"""Adam on the device over the model's one flat parameter buffer (DESIGN §11).
+"""Adam on the device over the model's one flat parameter buffer (docs/design.md §11).
 
 One kernel updates every block of the flat ``params`` buffer (MLP weights, hash tables, loss
 log-variances; see :mod:`nif_cl.nn.params`).  Choices (tiny-cuda-nn defaults where it has one):

@@ -2,7 +2,7 @@
 
 For each ray, the segments ``window_start .. window_start+K-1`` (clipped to the ray's
 ``count``) are taken in order.  Inside segment ``k`` the rest-space path is the straight
-chord ``r0 → r1`` (DESIGN §7); it is intersected with the rest-space triangles of that
+chord ``r0 → r1`` (docs/design.md §7); it is intersected with the rest-space triangles of that
 voxel's CSR list (``VoxelGrid.tri_offsets/tri_ids``) by the watertight test (Woop, Benthin,
 Wald 2013, as :func:`nif_cl.reference.hexahedron.ray_triangles`, zeros accepted) with the
 chord as the ray ``r0 + s (r1 - r0)``, keeping hits with ``-δ <= s <= 1 + δ``, ``δ =``
@@ -11,7 +11,7 @@ chord as the ray ``r0 + s (r1 - r0)``, keeping hits with ``-δ <= s <= 1 + δ``,
 consecutive chords share their end point but not their direction, so a surface through a
 joint is otherwise decided by two roundings of two different lines and can slip between
 them; with it, a crossing at a joint is found on the first of the two segments.  The
-first segment with a hit gives the result (DESIGN §8):
+first segment with a hit gives the result (docs/design.md §8):
 
 * ``k`` (relative to the window), ``s`` (the smallest; ties: the smaller triangle id),
   ``tri``, ``bary`` (weights of the triangle's vertices 0, 1, 2);

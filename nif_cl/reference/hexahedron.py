@@ -3,7 +3,7 @@
 This is the ground truth the traversal kernels are tested against, so it is written to be
 obviously right rather than fast (every occupied voxel's 12 face triangles are tested).
 
-Choices made here where the paper and DESIGN are silent:
+Choices made here where the paper and docs/design.md are silent:
 
 * **Watertight ray–triangle test** (Woop, Benthin, Wald 2013): the ray is sheared so that
   it becomes the ``+z`` axis of a ray space (``kz`` = axis of largest ``|d|``; ``kx, ky``
@@ -42,7 +42,7 @@ Choices made here where the paper and DESIGN are silent:
   segments if the ray leaves and re-enters a non-convex hexahedron.  All segments are
   sorted by ``(t0, t1, voxel)``.
 * Rest points on a face triangle use the same barycentric weights on the *rest* face
-  triangle (DESIGN §4), which inverts the piecewise-linear map on voxel boundaries exactly.
+  triangle (docs/design.md §4), which inverts the piecewise-linear map on voxel boundaries exactly.
 * Inverted voxels (``grid.inverted``) have inside-out faces: by default they raise
   :class:`ValueError` (``inverted="raise"``); ``inverted="skip"`` ignores them.
 """

@@ -1,6 +1,6 @@
 """Float64 NumPy twin of ``cl/traverse.cl``: exit-face traversal of deformed voxels.
 
-The algorithm (DESIGN §6) and every rule the kernel follows are stated here once; the kernel
+The algorithm (docs/design.md §6) and every rule the kernel follows are stated here once; the kernel
 (:mod:`nif_cl.rt.traverse`) implements the same rules in float32.
 
 Geometry
@@ -33,7 +33,7 @@ Per ray (``o + t d``, ``|d| = 1``, ``tmin <= t <= tmax``)
   ignored, so a voxel just left is never found again at its own exit, yet a voxel entered
   a rounding error before ``c`` (a diagonal neighbour at an edge) is.
 * **Segment start**: entered at ``t0 = key`` through a triangle: ``r0`` is the barycentric
-  map of the hit on that face triangle (DESIGN §4) with the face-plane coordinate set
+  map of the hit on that face triangle (docs/design.md §4) with the face-plane coordinate set
   exactly; inside: ``t0 = c``, entry triangle −1, ``r0`` from :func:`newton_rest` at
   ``x(c)``.
 * **Exit**: the leaving hit with the smallest ``t >= t0 - eps(t0)`` (for an inside start,
@@ -175,7 +175,7 @@ def hex_hits(o, setup, C8):
 def rest_on_face(occ, j, uvw, det, R):
     """Rest point of a hit on local face triangle ``j`` of voxels ``occ (n,3)``: the hit's
     barycentric weights applied to the rest triangle, the face-plane coordinate set exactly,
-    the others clamped to the voxel (DESIGN §4)."""
+    the others clamped to the voxel (docs/design.md §4)."""
     bary = uvw / det[:, None]
     loc = np.einsum("nk,nkd->nd", bary, CORNER_OFFSETS[LOCAL_TRIS[j]].astype(np.float64))
     f = j // 2

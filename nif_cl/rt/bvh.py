@@ -18,7 +18,7 @@ API (embree/warp style)::
     t, prim = bvh.intersect_boxes(origins, directions, tmin=0.0, tmax=inf)
     hit = bvh.occluded_boxes(origins, directions, tmin=0.0, tmax=inf)
 
-Choices made where the paper and DESIGN.md are silent:
+Choices made where the paper and docs/design.md are silent:
 
 - **Input boxes.**  float64 host boxes are rounded *outward* to float32 (lower down, upper
   up, at most 2 ulp looser; see ``reference.bvh.conservative_float32``), so a stored box

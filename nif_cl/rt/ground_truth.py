@@ -6,15 +6,15 @@ voxel (the VoxelGrid's CSR lists), in order, and reports the first hit: segment 
 window, chord parameter ``s``, triangle, barycentrics, absolute deformed ``t``, the
 distances ``D`` (deformed, from the window's first entry) and ``D_rest`` (along the window's
 rest chords), rest shading normal, deformed normal ``J^{-T} n_rest``, material and albedo
-(DESIGN §7–9).  The rules, tolerances and conventions are those of the float64 twin
+(docs/design.md §7–9).  The rules, tolerances and conventions are those of the float64 twin
 :mod:`nif_cl.reference.ground_truth` (its docstring is the specification).
 
-Choices made here where the paper and DESIGN are silent:
+Choices made here where the paper and docs/design.md are silent:
 
 * **Windows.**  ``compute(segments, window_start, K)`` looks at segments ``window_start ..
   window_start + K - 1`` of each ray (``window_start`` a scalar or one per ray; ``K=None``:
   every segment from ``window_start``); ``k`` is relative to the window and ``D``/``D_rest``
-  are measured from its first segment, so the model's sliding windows (DESIGN §9) get their
+  are measured from its first segment, so the model's sliding windows (docs/design.md §9) get their
   own targets.  A window past a ray's ``count`` is a miss.  Segments a traversal could not
   store (``overflow``) are not seen: resume the traversal first.
 * **Albedo** is looked up on the host for every albedo kind with the mesh's vectorized

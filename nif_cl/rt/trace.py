@@ -1,7 +1,7 @@
 """Exact reference tracer: a triangle mesh traced on the device with the watertight
 ray/triangle test (Woop, Benthin, Wald 2013) over the LBVH of :mod:`nif_cl.rt.bvh`, and
 :func:`trace_reference`, the "true" answer for a deformed pose (forward-deformed vertices,
-traced exactly; DESIGN.md §8).
+traced exactly; docs/design.md §8).
 
 API (embree/warp style)::
 
@@ -15,7 +15,7 @@ API (embree/warp style)::
     res = trace_reference(mesh, deformation, theta, origins, directions)
     res.t, res.hit, res.tri, res.bary, res.normal, res.albedo, res.material, res.position
 
-Choices made where the paper and DESIGN.md are silent:
+Choices made where the paper and docs/design.md are silent:
 
 - Hits are accepted in the open interval ``tmin < t < tmax`` (so ``tmin = 0`` does not
   re-hit the surface a ray starts on); ``tmin``/``tmax`` are scalars or ``(n,)`` arrays,

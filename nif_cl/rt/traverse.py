@@ -1,4 +1,4 @@
-"""Exit-face traversal of deformed voxels on the OpenCL device (DESIGN §6).
+"""Exit-face traversal of deformed voxels on the OpenCL device (docs/design.md §6).
 
 A :class:`Traverser` holds one voxel grid (the occupied voxels of a
 :class:`~nif_cl.geometry.voxelize.VoxelGrid`), one or many poses of it, and for every pose a BVH over
@@ -15,13 +15,13 @@ crossing of its inside interval found with the watertight test on its 12 face tr
 the ray steps to the neighbour across that face, or asks the BVH again when the neighbour is
 empty, outside the grid or unusable.
 
-Choices made here where the paper and DESIGN are silent:
+Choices made here where the paper and docs/design.md are silent:
 
 * **Output capacity.**  A fixed number of segment slots per ray, ``max_segments``
   (default 32), rather than a count pass and a fill pass: one pass, no host round trip.  A
   ray with more segments stops with ``overflow`` set and keeps its *resume state* (the start
   of the segment that did not fit); ``traverse(..., resume=segments)`` continues those rays
-  exactly there (the model slides windows of K segments, DESIGN §9).
+  exactly there (the model slides windows of K segments, docs/design.md §9).
 * **Step guard** ``max_steps`` (default ``16 R + 64``): voxel steps plus BVH queries per
   ray; a ray that reaches it stops with ``guard_hit`` set instead of looping.
 * **Poses.**  One BVH is built once over the *rest* voxel boxes; per pose
@@ -38,7 +38,7 @@ Choices made here where the paper and DESIGN are silent:
   kernel walks (``pack_nodes``), the corners as ``(B, M, 3)`` float32 for the ``M`` corners
   used by occupied voxels.  Each ray carries a pose index (``pose_ids``), so rays of many
   poses are traced in one launch.
-* **Inverted voxels** (trilinear Jacobian determinant ≤ 0 at a corner, DESIGN §3): poses
+* **Inverted voxels** (trilinear Jacobian determinant ≤ 0 at a corner, docs/design.md §3): poses
   with any raise :class:`~nif_cl.geometry.grid.InvertedVoxelsError` unless the Traverser was made
   with ``allow_inverted=True``; then the inverted voxels are treated as empty for that pose
   (never traced through silently: :attr:`Traverser.inverted_counts` reports them), the same

@@ -1,5 +1,5 @@
 """Query windows: traversal segments → network inputs, and predicted distances → hits
-(DESIGN §9).  Shared by training (:mod:`nif_cl.training.dataset`) and inference
+(docs/design.md §9).  Shared by training (:mod:`nif_cl.training.dataset`) and inference
 (:mod:`nif_cl.model.model`), so both see exactly the same windows.
 
 A ray's segments ``0, 1, 2, …`` (from :meth:`nif_cl.rt.traverse.Traverser.traverse`, in ray
@@ -11,7 +11,7 @@ ray's last segment is zero with its segment flag 0 (``n_flags = K``).
 Reconstruction of the user's hit from a predicted distance ``D`` (:meth:`Windows.reconstruct`):
 
 * ``distance_space="rest"``: ``D`` is ``D_rest``, the length along the window's rest chords
-  (DESIGN §8).  With chord lengths ``L_j = |r1_j - r0_j|`` and ``C_j = Σ_{i<j} L_i``, the hit
+  (docs/design.md §8).  With chord lengths ``L_j = |r1_j - r0_j|`` and ``C_j = Σ_{i<j} L_i``, the hit
   is on the first segment ``k`` with ``L_k > 0`` and ``D <= C_k + L_k``, at
   ``s = (D - C_k) / L_k``; ``t = t0_k + s (t1_k - t0_k)``, rest point
   ``r0_k + s (r1_k - r0_k)``.  This inverts the ground truth's ``D_rest`` exactly (up to
@@ -23,7 +23,7 @@ Reconstruction of the user's hit from a predicted distance ``D`` (:meth:`Windows
   between them) is snapped to the nearer segment end (ties: the earlier one), because a
   hit can only lie in an occupied voxel.
 
-**Clamping** (a choice; DESIGN only says "reconstruct"): the predicted distance is clamped
+**Clamping** (a choice; docs/design.md only says "reconstruct"): the predicted distance is clamped
 to the window's extent — ``[0, Σ L_j]`` in rest space, ``[t0_first, t1_last]`` in deformed
 space — so a network that overshoots puts the hit at the window's last exit, never past
 it (the next window is the next query's business).  A non-finite predicted distance is

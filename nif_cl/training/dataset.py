@@ -1,5 +1,5 @@
 """Pose-sampled training data: rays in deformed space → traversal → windows of ``K``
-segments → linearized ground truth (DESIGN §8–9), generated on the device in chunks.
+segments → linearized ground truth (docs/design.md §8–9), generated on the device in chunks.
 
 :class:`SampleGenerator` turns poses ``thetas (B, P)`` and a ray count into
 :class:`Samples`, the network's training rows: ``points (N, 2K, 3)`` rest points of a
@@ -531,7 +531,7 @@ def sample_poses(deformation, n, rng, traverser=None, max_redraws=1000):
 
 def linearized_first_hit(traverser, ground_truth, origins, directions, tmin=0.0,
                          pose_ids=None, tmax=np.inf) -> dict:
-    """The linearized ground truth of whole rays (DESIGN §8) as a query result: ``hit, t,
+    """The linearized ground truth of whole rays (docs/design.md §8) as a query result: ``hit, t,
     normal`` (deformed), ``albedo, material``; overflowing rays are resumed until done.
     With a finite ``tmax`` the traversal ends the last segment at ``tmax`` (its rest chord
     then ends at the rest point of ``tmax``) and hits at ``t >= tmax`` are misses."""

@@ -20,7 +20,7 @@ checkpoints and a divergence guard (issue 5 "Trainer").
 * **Validation** every ``validate_every`` steps and at the end, on ``n_val_poses`` held-out
   poses with ``val_rays`` rays each (the dataset's ray mix), fixed for the run:
   :func:`nif_cl.evaluation.metrics.compare` of ``model.trace`` against the linearized ground truth of
-  the whole ray (DESIGN §8), per pose and as the mean (:func:`nif_cl.evaluation.metrics.mean_over_poses`),
+  the whole ray (docs/design.md §8), per pose and as the mean (:func:`nif_cl.evaluation.metrics.mean_over_poses`),
   plus ``all_miss_hit_accuracy``: the hit accuracy of a network that always says "miss" on
   the same rays.
 * **Checkpoints**: with ``checkpoint`` a path, the model file (:meth:`Model.save`, atomic)

@@ -12,7 +12,7 @@ implements the :class:`Deformation` protocol (see ``CONVENTIONS.md``):
   on the Jacobian; a failed inverse raises :class:`DeformationInverseError` (it names how
   many points failed and the worst residual) instead of returning garbage.
 
-Choices made where the paper and DESIGN are silent (each family's docstring gives its
+Choices made where the paper and docs/design.md are silent (each family's docstring gives its
 formula, axes, centre and parameter box):
 
 * Every family's parameter defaults are its identity pose, so ``default_theta()`` equals
