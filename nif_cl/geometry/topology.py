@@ -67,7 +67,7 @@ def corner_dets(C8, R):
     """``(..., 8)`` determinants of ``R·[e_u e_v e_w]`` at each local corner of voxels with
     corners ``C8 (..., 8, 3)`` (the edges leaving the corner; DeformedGrid.corner_det)."""
     # closed-form 3x3 determinant u . (v x w), vectorized over every voxel and corner at once
-    # (np.linalg.det on millions of 3x3 blocks was 90 % of set_pose at R = 128); the same
+    # (np.linalg.det on millions of 3x3 blocks dominated set_pose at large R); the same
     # value up to rounding.  The edge along axis a at corner c is hi - lo of the corner pair
     # {c, c ^ 2^a}, whichever of the two c is.
     C8 = np.asarray(C8, dtype=np.float64)

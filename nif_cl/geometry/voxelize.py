@@ -446,7 +446,7 @@ def voxelize(mesh, resolution, *, eps: float = DEFAULT_EPS, solid: bool = False,
     interior voxels (winding number of the centre > 0.5, empty triangle lists);
     ``inside`` stores ``corner_inside``; ``chunk_pairs`` bounds the number of
     triangle–voxel candidate pairs tested at once (temporaries ≈ 450 bytes a pair, about
-    30 MB at the default; smaller chunks were also faster in the benchmark).  A grid whose
+    30 MB at the default).  A grid whose
     estimated memory is too large raises :class:`VoxelizeMemoryError` before anything is
     allocated (module docstring, "Memory bound").
     """

@@ -73,9 +73,8 @@ class QueryEngine:
     """
 
     #: default pool budget (bytes) and the largest default chunk: each iteration has a
-    #: fixed cost (launches, two reads), so fewer, larger wavefronts are faster -- measured
-    #: on 262 144 bench rays (AMD EPYC, AVX2): 278 / 328 / 344 k rays/s with chunks of
-    #: 65 536 / 131 072 / 262 144 rays (72 / 36 / 18 iterations)
+    #: fixed cost (launches, two reads), so fewer, larger wavefronts are faster (README,
+    #: "Measurements behind design choices")
     POOL_BYTES = 256 << 20
     MAX_CHUNK = 1 << 18
 

@@ -50,10 +50,8 @@ Gradient modes (``grad_mode``), because PoCL has no float atomics:
       ``PRIVATE_SCRATCH_LIMIT`` bytes, else ``"atomic"`` (GPUs have many more threads than
       copies could serve, and large tables make the copies' zeroing and reduction costly).
 
-    Measured on PoCL 3.0 (2 CPU cores, shared with other jobs, best of interleaved rounds),
-    batch 16384, L=2, Fdim=3, T=2^16: 16384 samples × 7 lookups (F=3, P=1, or F=0, P=7)
-    backward atomic 24–26 ms, private 3.3–3.9 ms; forward 10–11 M samples/s with 8 lanes
-    (8.2–8.6 M with 1), work-group size 16…256 within noise.  Hence "private" on CPUs.
+    On a CPU the private-table backward is several times faster than the atomic one
+    (README, "Measurements behind design choices"); hence "private" on CPUs.
 
 Summation order differs between modes (and between runs in atomic mode), so gradients agree
 to float32 rounding, not bit for bit.  The kernels assume an in-order queue (the default):
@@ -300,9 +298,9 @@ class Encoding:
     ``vector_width``: points per work-item of the forward kernel, processed with OpenCL vector
     types (1, 2, 4 or 8; default :meth:`cpu_vector_width` on CPU devices, 1 elsewhere);
     ``backward_vector_width`` the same for the backward kernels (default 1: the scatter is
-    per lane anyway, and 1 measured fastest for the private-table mode on PoCL).
+    per lane anyway, and 1 is the fastest for the private-table mode on PoCL).
     ``local_size``: work-group size of the forward / atomic-backward kernels (default
-    ``DEFAULT_LOCAL_SIZE`` = 64, clipped to the device limit; 16–256 measured alike on PoCL).
+    ``DEFAULT_LOCAL_SIZE`` = 64, clipped to the device limit; 16–256 run alike on PoCL).
     """
 
     param_group = "hash_tables"
@@ -312,10 +310,9 @@ class Encoding:
     @classmethod
     def cpu_vector_width(cls, info) -> int:
         """Forward points per work-item on a CPU: ``CPU_VECTOR_WIDTH`` (8) where the device
-        prefers 16-lane float vectors (AVX-512), 4 where it prefers 8 or fewer (AVX2):
-        measured on PoCL 3.0, AMD EPYC (AVX2), 2 points a sample: 3.2 M samples/s with 4
-        lanes, 2.95 M with 8, 2.5 M with 2.  The outputs do not depend on it (per-lane
-        arithmetic)."""
+        prefers 16-lane float vectors (AVX-512), 4 where it prefers 8 or fewer (AVX2), the
+        fastest measured there (README, "Measurements behind design choices").  The outputs
+        do not depend on it (per-lane arithmetic)."""
         pw = int(getattr(info, "preferred_float_vector_width", 16) or 16)
         return cls.CPU_VECTOR_WIDTH if pw >= 16 else 4
 

@@ -162,10 +162,9 @@ def default_rows(width: int, float_vector_width: int = 16) -> int:
     """Samples per work-item: as many as keep the ``rows x width/16`` float16 accumulators
     within 16 vector registers of the device's preferred float vector width (a float16 is
     one 512-bit register, two 256-bit ones): with 16 lanes (AVX-512) 8 for W<=32, 4 for
-    W=64, 2 for W=128; with 8 lanes (AVX2) half that.  Measured for inference on PoCL 3.0,
-    W = 64, 85 inputs, H = 3: AMD EPYC (AVX2) 2.9 M rows/s with 1 or 2 rows, 2.1 M with 4;
-    the outputs are bit-identical for any row count (each row's sums run in the same
-    order)."""
+    W=64, 2 for W=128; with 8 lanes (AVX2) half that (measured: README, "Measurements
+    behind design choices"); the outputs are bit-identical for any row count (each row's
+    sums run in the same order)."""
     lanes = 16 if int(float_vector_width) >= 16 else max(1, int(float_vector_width))
     return max(1, min(8, 16 * lanes // int(width)))
 

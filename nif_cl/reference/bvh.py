@@ -61,8 +61,8 @@ def conservative_float32(lowers, uppers):
 
     Each bound is pushed outward by ``|x| * 2^-23 + 2^-140`` in float64 before rounding to
     nearest, which always lands on the safe side: at most 2 float32 ulp looser for normal
-    numbers (a few hundred denormal steps near 0).  Vectorized, ~0.2 ms for 30 k boxes
-    (``np.nextafter`` on the offending entries was 5x slower)."""
+    numbers (a few hundred denormal steps near 0).  Vectorized (cheaper than
+    ``np.nextafter`` on the offending entries)."""
     lo64 = np.asarray(lowers, dtype=np.float64)
     hi64 = np.asarray(uppers, dtype=np.float64)
     lo = (lo64 - (np.abs(lo64) * 2.0 ** -23 + 2.0 ** -140)).astype(np.float32)

@@ -33,27 +33,13 @@ Choices made where the paper and docs/design.md are silent:
 - **Sort.**  ``sort="host"`` reads the codes back and uses NumPy's stable ``argsort``
   (then uploads the order and the sorted codes); ``sort="device"`` uses
   ``pyopencl.algorithm.RadixSort`` (stable LSD radix over 30 key bits; built once per
-  context, ~1 s).  ``"auto"`` (default) picks host on CPU devices, device otherwise (where
-  the read-back would cross a bus).  Measured with ``bench/bench_tracer.py`` on the
-  2-core PoCL 3.0 CPU device (medians, machine shared with other jobs, load ~1.6):
-
-  ======== =============================== ============== ===================
-  keys     host: read back + argsort + up  RadixSort      whole build host/dev
-  ======== =============================== ============== ===================
-  5 000    0.33 ms                         2.73 ms        1.04 / 3.74 ms
-  30 000   2.10 ms                         6.76 ms        4.98 / 9.84 ms
-  65 536   4.87 ms                         13.6 ms        11.1 / 21.7 ms
-  100 000  7.85 ms                         22.8 ms        17.6 / 34.6 ms
-  ======== =============================== ============== ===================
-
-  so the host sort is 2-8x faster on this device at every size measured.
+  context once).  ``"auto"`` (default) picks host on CPU devices, where the host sort is
+  the faster at every size ``bench/bench_tracer.py`` measures (README, "Measurements
+  behind design choices"), device otherwise (where the read-back would cross a bus).
 - **Refit** runs only the bottom-up kernel (plus the upload when given host arrays) and, by
   default, waits for it (``sync=True``) so that ``refit_ms`` is the real time; with
   ``sync=False`` the work is only enqueued (in-order queue: later kernels see the result)
-  and ``refit_ms`` is not measured (None).  Measured (same bench and machine): 5 k boxes
-  0.14-0.23 ms, 30 k boxes 0.80 ms in place / 0.90 ms from float32 host arrays / 1.31 ms
-  from float64 host arrays (the outward rounding costs ~0.2 ms); the kernel alone is
-  ~0.45 ms at 30 k on an idle machine.
+  and ``refit_ms`` is not measured (None); ``bench/bench_tracer.py`` times it.
 - **N = 0** is allowed: every query misses.  **N = 1**: the root is the single leaf.
 - ``sah_cost`` = (sum of internal-node areas + sum of leaf areas) / root area (traversal
   and intersection costs 1); ``depth`` = most edges from the root to a leaf.

@@ -50,12 +50,7 @@ Choices made where the paper and docs/design.md are silent:
   :mod:`nif_cl.rt.bvh`, possible with a smaller ``stack_size``) raises
   :class:`nif_cl.rt.bvh.BvhStackOverflowError` rather than returning a possibly wrong answer.
 
-Measured (``bench/bench_tracer.py``; PoCL 3.0 CPU, 2 cores, shared machine, load ~1.6):
-bunny 56 172 triangles, 1 M random rays (61 % hit): build 12.8 ms (8.1 ms rebuild), refit
-2.9 ms, intersect 1.23 Mrays/s end to end (1.36 without host preparation), occluded
-1.59 Mrays/s.  embreex 4.4.0 (Embree 4; its ``run`` is single-threaded, a second Python
-thread gave no speed-up) on the same rays: 4.6 (intersect) / 5.0 (occluded) Mrays/s, same
-primitive as ours on 100.00 % of the rays; ratio nif_cl/embreex 0.27 and 0.31.
+Speed against embreex: ``bench/bench_tracer.py`` (README, benchmarks).
 """
 from __future__ import annotations
 

@@ -27,12 +27,12 @@ Choices made here where the paper and docs/design.md are silent:
 * **Poses.**  One BVH is built once over the *rest* voxel boxes; per pose
   (``set_pose``/``set_poses``/``set_grids``) its topology is rebuilt from the deformed voxel
   boxes (``tree="rebuild"``, the default: Morton codes of the deformed boxes, so the tree
-  follows the deformation; measured 23 % fewer node visits per query and about 10 % faster
-  traversal on the twisted bunny at R = 32, for about 1 ms more per pose) or only refitted
+  follows the deformation: fewer node visits per query and a faster traversal for a little
+  more work per pose; README, "Measurements behind design choices") or only refitted
   (``tree="refit"``: the rest topology, the cheapest pose update).  The tree changes which
   leaves a query tests and in which order; what it finds can differ only where two voxels'
   events tie within the snapping tolerance (the query keeps the first best it meets, as
-  before); on 100 k bench rays both trees gave bit-identical segments.  ``refit_ms`` is
+  before).  ``refit_ms`` is
   then the rebuild's time.  The node arrays of
   all ``B`` poses stay on the device side by side, with the child-box records the traversal
   kernel walks (``pack_nodes``), the corners as ``(B, M, 3)`` float32 for the ``M`` corners

@@ -44,7 +44,7 @@ straight from the traversal and repeats :meth:`Windows.reconstruct` and
 
 :func:`rest_to_deformed_normal` evaluates the trilinear Jacobian as 3×3 component arrays
 (the same products summed in the same order as the plain ``einsum`` formula kept in
-:mod:`nif_cl.reference.windows`, equal bit for bit, about 4× faster).
+:mod:`nif_cl.reference.windows`, equal bit for bit, and faster).
 """
 from __future__ import annotations
 
