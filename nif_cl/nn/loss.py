@@ -79,6 +79,7 @@ __all__ = [
     "REGRESSION",
     "TARGET_COLUMNS",
     "N_TARGET_COLUMNS",
+    "TARGET_SLICES",
     "OUTPUT_COLUMNS",
     "N_HEAD_COLUMNS",
     "output_columns",
@@ -98,6 +99,10 @@ CLASSIFICATION = ("occlusion", "material")
 REGRESSION = ("distance", "normal", "albedo")
 TARGET_COLUMNS = ("hit", "distance", "nx", "ny", "nz", "r", "g", "b")
 N_TARGET_COLUMNS = len(TARGET_COLUMNS)
+#: The target row's fields: name -> column index or slice (the material label is separate).
+TARGET_SLICES = {"hit": 0, "distance": 1, "normal": slice(2, 5), "albedo": slice(5, 8)}
+assert [TARGET_COLUMNS[c] if isinstance(c, int) else TARGET_COLUMNS[c][0]
+        for c in TARGET_SLICES.values()] == ["hit", "distance", "nx", "r"]
 
 #: The network's output row, one head per task in TASKS order: the raw ``z_out`` the loss
 #: reads and the inference kernel's ``outputs`` (after the head activations, see

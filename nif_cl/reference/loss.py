@@ -21,6 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..nn.loss import N_HEAD_COLUMNS, OUTPUT_COLUMNS, TARGET_SLICES
+
+# columns of the network's output row z and of the target row t (nif_cl.nn.loss)
+_ZO, _ZD, _ZN, _ZA = (OUTPUT_COLUMNS[k] for k in ("occlusion", "distance", "normal", "albedo"))
+_ZM = OUTPUT_COLUMNS["material"]
+_TH, _TD, _TN, _TA = (TARGET_SLICES[k] for k in ("hit", "distance", "normal", "albedo"))
+
 __all__ = ["TASKS", "KIND", "LossResult", "sample_ok", "per_sample", "loss_and_grad"]
 
 TASKS = ("occlusion", "distance", "normal", "albedo", "material")
@@ -47,13 +54,14 @@ def sample_ok(x, targets, labels, weights, n_materials):
     x = np.asarray(x, dtype=np.float64)
     t = np.asarray(targets, dtype=np.float64)
     lab = np.asarray(labels)
-    ok = np.isfinite(x).all(1) & np.isfinite(t[:, 0])
+    ok = np.isfinite(x).all(1) & np.isfinite(t[:, _TH])
     if weights is not None:
         w = np.asarray(weights, dtype=np.float64)
         ok &= np.isfinite(w) & (w >= 0)
     with np.errstate(invalid="ignore"):
-        hit = t[:, 0] > 0.5
-        hit_ok = np.isfinite(t[:, 1:8]).all(1) & (t[:, 1] >= 0) & (lab >= 0) & (lab < n_materials)
+        hit = t[:, _TH] > 0.5
+        hit_ok = (np.isfinite(t[:, _TD:_TA.stop]).all(1) & (t[:, _TD] >= 0) & (lab >= 0)
+                  & (lab < n_materials))
     ok &= ~hit | hit_ok
     return ok
 
@@ -68,18 +76,18 @@ def per_sample(z, targets, labels, net_cfg, loss_cfg):
     z = np.asarray(z, dtype=np.float64)
     t = np.nan_to_num(np.asarray(targets, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     n, n_out = z.shape
-    m = n_out - 8
+    m = n_out - N_HEAD_COLUMNS
     lab = np.clip(np.asarray(labels).astype(np.int64), 0, m - 1)
     l = np.zeros((n, 5))
     g = np.zeros((5, n, n_out))
     # occlusion
-    y = t[:, 0]
-    zo = z[:, 0]
+    y = t[:, _TH]
+    zo = z[:, _ZO]
     l[:, 0] = np.maximum(zo, 0) - zo * y + np.log1p(np.exp(-np.abs(zo)))
-    g[0, :, 0] = _sigmoid(zo) - y
+    g[0, :, _ZO] = _sigmoid(zo) - y
     # distance
-    zd = z[:, 1]
-    big_d = t[:, 1]
+    zd = z[:, _ZD]
+    big_d = t[:, _TD]
     if net_cfg.distance_activation == "relu":
         d = np.maximum(zd, 0.0)
         dd = (zd > 0).astype(np.float64)
@@ -93,28 +101,28 @@ def per_sample(z, targets, labels, net_cfg, loss_cfg):
         eps = loss_cfg.distance_eps
         r = np.log(d + eps) - np.log(np.maximum(big_d, 0.0) + eps)
         l[:, 1] = r * r
-        g[1, :, 1] = 2 * r / (d + eps) * dd
+        g[1, :, _ZD] = 2 * r / (d + eps) * dd
     else:
         r = (d - big_d) / net_cfg.max_distance
         l[:, 1] = r * r
-        g[1, :, 1] = 2 * r / net_cfg.max_distance * dd
+        g[1, :, _ZD] = 2 * r / net_cfg.max_distance * dd
     # normal
     e2 = loss_cfg.normal_eps ** 2
-    nv = z[:, 2:5]
+    nv = z[:, _ZN]
     nn = np.sqrt((nv * nv).sum(1) + e2)
     u = nv / nn[:, None]
-    tv = t[:, 2:5]
+    tv = t[:, _TN]
     tn = tv / np.sqrt((tv * tv).sum(1) + e2)[:, None]
     c = (u * tn).sum(1)
     l[:, 2] = 1 - c
-    g[2, :, 2:5] = -(tn - c[:, None] * u) / nn[:, None]
+    g[2, :, _ZN] = -(tn - c[:, None] * u) / nn[:, None]
     # albedo
-    a = _sigmoid(z[:, 5:8])
-    diff = a - t[:, 5:8]
+    a = _sigmoid(z[:, _ZA])
+    diff = a - t[:, _TA]
     l[:, 3] = np.abs(diff).mean(1)
-    g[3, :, 5:8] = np.sign(diff) * a * (1 - a) / 3.0
+    g[3, :, _ZA] = np.sign(diff) * a * (1 - a) / 3.0
     # material
-    zl = z[:, 8:]
+    zl = z[:, _ZM]
     zmax = zl.max(1, keepdims=True)
     ex = np.exp(zl - zmax)
     se = ex.sum(1, keepdims=True)
@@ -122,7 +130,7 @@ def per_sample(z, targets, labels, net_cfg, loss_cfg):
     l[:, 4] = lse - zl[np.arange(n), lab]
     p = ex / se
     p[np.arange(n), lab] -= 1.0
-    g[4, :, 8:] = p
+    g[4, :, _ZM] = p
     return l, g
 
 
@@ -136,7 +144,7 @@ def loss_and_grad(z, targets, labels, log_vars, net_cfg, loss_cfg, weights=None,
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)
     w = np.where(ok, np.nan_to_num(w), 0.0)
     with np.errstate(invalid="ignore"):
-        hit = ok & (np.nan_to_num(t[:, 0]) > 0.5)
+        hit = ok & (np.nan_to_num(t[:, _TH]) > 0.5)
     l, g = per_sample(z, targets, labels, net_cfg, loss_cfg)
     counted = np.stack([ok] + [hit] * 4, axis=1)  # (N,5)
     wc = np.where(counted, w[:, None], 0.0)

@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import Config
+from ..nn.loss import N_TARGET_COLUMNS, TARGET_SLICES
 from ..rt.ground_truth import GroundTruth
 from ..rt.traverse import Traverser
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES, Windows, enumerate_windows
@@ -478,15 +479,15 @@ class SampleGenerator:
                 wnd = Windows.from_segments(seg, rays, win * K, K)
                 pts, pv, flags = wnd.inputs()
                 is_hit = hit[rays] & (win == w_hit[rays])
-                tg = np.zeros((rays.size, 8), np.float32)
+                tg = np.zeros((rays.size, N_TARGET_COLUMNS), np.float32)
                 lab = np.full(rays.size, -1, np.int32)
                 hr = rays[is_hit]
-                tg[is_hit, 0] = 1.0
+                tg[is_hit, TARGET_SLICES["hit"]] = 1.0
                 dist = hw.D_rest if self.distance_space == "rest" else hw.D
                 nrm = hw.n_rest if self.normal_space == "rest" else hw.n_def
-                tg[is_hit, 1] = dist[hr]
-                tg[is_hit, 2:5] = nrm[hr]
-                tg[is_hit, 5:8] = hw.albedo[hr]
+                tg[is_hit, TARGET_SLICES["distance"]] = dist[hr]
+                tg[is_hit, TARGET_SLICES["normal"]] = nrm[hr]
+                tg[is_hit, TARGET_SLICES["albedo"]] = hw.albedo[hr]
                 lab[is_hit] = hw.material[hr]
                 if not np.array_equal(hw.hit[hr], np.ones(hr.size, bool)):
                     raise RuntimeError("internal: the hit window's ground truth is a miss")
