@@ -38,6 +38,9 @@
 #ifndef QUERY_K
 #define QUERY_K 1
 #endif
+#ifndef QUERY_HIT_THRESHOLD      /* a window decides its ray when p(hit) > this */
+#define QUERY_HIT_THRESHOLD 0.5f
+#endif
 #ifndef QUERY_DIST_REST
 #define QUERY_DIST_REST 1      /* 1: distance_space "rest", 0: "deformed" */
 #endif
@@ -209,7 +212,7 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
     const int ray = w_ray[i];
     const int nv = w_n[i];
     __global const float *z = net + (size_t)i * (size_t)net_stride;
-    if (!(z[0] > 0.5f)) {
+    if (!(z[0] > QUERY_HIT_THRESHOLD)) {
         if (st_i[5 * ray] != 2) next_rows[atomic_inc(&counters[0])] = ray;
         return;
     }

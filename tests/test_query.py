@@ -195,6 +195,33 @@ def test_engine_other_spaces(mesh, spaces):
     assert a["hit"].sum() > 50
 
 
+@pytest.mark.parametrize("threshold", [0.3, 0.7])
+def test_engine_hit_threshold(model, threshold):
+    """Another decision threshold (QueryEngine(hit_threshold=...), -D QUERY_HIT_THRESHOLD):
+    equal to the twin with the same float32 threshold, and it moves the decisions the way
+    it should (a lower threshold decides more rays, earlier)."""
+    require(None, "fp64")
+    rng = np.random.default_rng(23)
+    theta = np.array([-1.5])
+    o, d, tmin = rays_for(model, theta, 2000, rng)
+    oo, dd, t0, t1 = model._rays(o, d, tmin, np.inf)
+    tr = model.set_pose(theta)
+    cfg = model.config
+    eng = QueryEngine(tr, model.field, model.K, cfg.distance_space, cfg.normal_space,
+                      hit_threshold=threshold)
+    a = eng.run(oo, dd, t0, t1)
+    b = refq.query_windows(tr, model.field, model.K, cfg.distance_space, cfg.normal_space,
+                           oo, dd, t0, t1, hit_threshold=threshold)
+    _assert_same(a, b, 1e-12, f"threshold {threshold}")
+    base = model.query_engine().run(oo, dd, t0, t1)
+    if threshold < 0.5:
+        assert a["hit"].sum() > base["hit"].sum()
+    else:
+        assert a["hit"].sum() < base["hit"].sum()
+    with pytest.raises(ValueError, match="hit_threshold must be a number in"):
+        QueryEngine(tr, model.field, model.K, hit_threshold=1.0)
+
+
 def test_engine_float_path(model):
     """The float32 reconstruction (devices without fp64; forced here): t within 1e-6
     relative + 1e-7 absolute of the twin (a few float32 roundings of values <= ~3), normals

@@ -11,7 +11,8 @@ traversal state and output; then, while rays are active, one iteration is
    by up to ``K`` segments, its next window, written straight as the encoder's inputs;
 2. the field's encoding + fused MLP inference on those rows
    (:meth:`nif_cl.nn.field.NeuralField.enqueue_infer_into`, the training kernels' twins);
-3. ``query_decide``: a window with ``p(hit) > 0.5`` decides its ray — the hit's ``t`` rebuilt
+3. ``query_decide``: a window with ``p(hit) > hit_threshold`` (default 0.5) decides its
+   ray — the hit's ``t`` rebuilt
    from the predicted distance (:meth:`nif_cl.rt.windows.Windows.reconstruct`'s rules, both
    distance spaces), kept when ``tmin < t < tmax``, and for :meth:`trace` its deformed normal
    (``J^{-T}`` of the rest normal, :func:`nif_cl.rt.windows.rest_to_deformed_normal`), albedo and
@@ -79,7 +80,10 @@ class QueryEngine:
     MAX_CHUNK = 1 << 18
 
     def __init__(self, traverser, field, K, distance_space="rest", normal_space="rest", *,
-                 chunk=None, local_size=64, force_float=False):
+                 chunk=None, local_size=64, force_float=False, hit_threshold=0.5):
+        if isinstance(hit_threshold, bool) or not isinstance(hit_threshold, (int, float)) or \
+                not 0.0 < float(hit_threshold) < 1.0:
+            raise ValueError(f"hit_threshold must be a number in (0, 1), got {hit_threshold!r}")
         if distance_space not in DISTANCE_SPACES:
             raise ValueError(f"distance_space must be one of {DISTANCE_SPACES}, got "
                              f"{distance_space!r}")
@@ -103,6 +107,10 @@ class QueryEngine:
         defines = dict(getattr(traverser, "defines", {}))   # the traversal's own knobs
         defines.update({"QUERY_K": self.K, "QUERY_DIST_REST": int(distance_space == "rest"),
                         "QUERY_NORMAL_REST": int(normal_space == "rest")})
+        #: p(hit) above which a window decides its ray, as the float32 the kernel compares
+        self.hit_threshold = float(np.float32(hit_threshold))
+        if self.hit_threshold != 0.5:
+            defines["QUERY_HIT_THRESHOLD"] = self.hit_threshold
         if force_float:
             defines["QUERY_FORCE_FLOAT"] = 1
         prg = runtime.build_program(q, "query.cl", defines)

@@ -21,7 +21,7 @@ __all__ = ["query_windows"]
 
 
 def query_windows(traverser, field, K, distance_space, normal_space, origins, directions,
-                  tmin, tmax, shade=True):
+                  tmin, tmax, shade=True, hit_threshold=0.5):
     """Closest hits (``shade``: with normal, albedo, material) of unit-direction rays in the
     traverser's one pose, by the host-window path (module docstring).  Returns the arrays of
     :meth:`nif_cl.model.query.QueryEngine.run` plus ``guard (n,) bool`` (rays the traversal's step
@@ -49,7 +49,8 @@ def query_windows(traverser, field, K, distance_space, normal_space, origins, di
             wnd = Windows.from_segments(seg, rays, w * K, K)
             pts, pv, flags = wnd.inputs()
             r = field.infer(pts, pv, flags)
-            hw = r["hit_probability"] > 0.5
+            # the float32 probability against the float32 threshold, as the kernel compares
+            hw = np.asarray(r["hit_probability"], np.float32) > np.float32(hit_threshold)
             hr = rays[hw]
             active[hr] = False
             if hw.any():
