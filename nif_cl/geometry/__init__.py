@@ -1,6 +1,7 @@
-"""Geometry in rest space and its deformation: the mesh and its loading (``mesh``), the
-rest voxels (``voxelize``), the deformation families (``deform``) and one pose of the voxel
-grid (``grid``).  Data flows on to :mod:`nif_cl.rt`.
+"""Geometry in rest space and its deformation: the mesh (``mesh``) and its loading
+(``mesh_io``, re-exported by ``mesh``), the rest voxels (``voxelize``), the deformation
+families (``deform``) and one pose of the voxel grid (``grid``).  Data flows on to
+:mod:`nif_cl.rt`.
 
 A function named like its module (``voxelize``) is not re-exported here, so that
 ``nif_cl.geometry.voxelize`` stays the module; the top level re-exports the function."""

@@ -1,7 +1,9 @@
-"""The model: voxels + deformation family + neural field (``model``: config, presets, the
-model file, queries) and the device-resident query engine (``query``)."""
-from .model import (FORMAT_VERSION, MAGIC, PRESETS, Model, ModelConfig, ModelFileError,
-                    PoseOutsideBoxError, UnrepresentablePoseError, preset)
+"""The model: voxels + deformation family + neural field (``model``: the model and its
+queries), its configuration and presets (``config``), the model file (``fileformat``) and the
+device-resident query engine (``query``)."""
+from .config import PRESETS, ModelConfig, preset
+from .fileformat import FORMAT_VERSION, MAGIC, ModelFileError
+from .model import Model, PoseOutsideBoxError, UnrepresentablePoseError
 from .query import QueryEngine
 
 __all__ = ["FORMAT_VERSION", "MAGIC", "PRESETS", "Model", "ModelConfig", "ModelFileError",

@@ -1,5 +1,7 @@
 """The model: a voxelized rest mesh, a deformation family and a :class:`~nif_cl.nn.field.NeuralField`,
-with ray queries (DESIGN §9, §13), presets (DESIGN "Variants") and a checksummed model file.
+with ray queries (DESIGN §9, §13).  Its configuration and presets are
+:mod:`nif_cl.model.config`, its checksummed file :mod:`nif_cl.model.fileformat` (both
+re-exported here).
 
 Queries (:meth:`Model.trace`, :meth:`Model.occluded`): rays in *deformed* space of the rest
 cube's frame, one pose ``theta``.  The rays are traversed through the deformed voxels
@@ -31,81 +33,33 @@ between threads: its queries and pose changes are serialized by a lock (they sha
 pose, the traverser and the engine's buffers); training a model while another thread
 queries it is not supported.
 
-Presets (:func:`preset`), every difference a field of :class:`ModelConfig` /
-:class:`~nif_cl.nn.field.FieldConfig`:
-
-* ``"proposed"``: pose distribution, PE∘grid (``F = 3``), ReLU distance head + log-MSE,
-  uncertainty weighting, ``distance_space = normal_space = "rest"``.
-* ``"deformed-baseline"``: pose distribution, grid-only encoding (``F = 0``), LSNIF's loss
-  (:meth:`LossConfig.baseline`: fixed equal weights) and sigmoid distance head
-  (``max_distance``, :meth:`NetworkConfig.baseline`), ``distance_space = "deformed"``.
-  ``normal_space`` stays ``"rest"``: DESIGN lists only the encoding, the loss and the
-  distance head/space as the baseline's differences (the rest-space supervision is the
-  deformation-aware pipeline both share).
-* ``"lsnif-static"``: the deformed baseline trained on ONE pose (``static_pose = True``: the
-  family's identity pose, else its default pose).
-
-Model file (:meth:`Model.save`, :meth:`Model.load`), little-endian, one file::
-
-    b"NIFCLMDL"  u32 format_version  u64 header_bytes  header (UTF-8 JSON)
-    params (float32, header["params"]["count"] values)  sha256 of everything before (32 B)
-
-The header holds the format version, the model and field configs, the deformation family
-(``Deformation.to_json``), the voxel occupancy (``np.packbits``, base64), the number and
-names of materials, the mesh normalization (``NormalizeTransform``), the parameter layout
-and optional training info.  It is written atomically (temp file + ``os.replace``).  Loading
-checks, in order: size, magic, format version, declared sizes, checksum, then that the
-configs rebuild a network with exactly the stored parameter layout; any failure raises
-:class:`ModelFileError` (a ``ValueError``) saying what is wrong.  A loaded model has no mesh
-(``mesh is None``): it can answer queries; training or the exact reference needs the mesh
-(:meth:`Model.attach_mesh`).
+A model is saved and loaded by :meth:`Model.save` / :meth:`Model.load` (the file format:
+:mod:`nif_cl.model.fileformat`).  A loaded model has no mesh (``mesh is None``): it can
+answer queries; training or the exact reference needs the mesh (:meth:`Model.attach_mesh`).
 """
 from __future__ import annotations
 
-import base64
-import dataclasses
-import hashlib
-import json
-import math
-import struct
 import threading
 import warnings
-from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 
 import numpy as np
-import pyopencl as cl
 
 from .. import runtime
-from ..config import Config
-from ..geometry.deform import deformation_from_json
-from ..nn.encoding import EncodingConfig
-from ..nn.field import FieldConfig, NeuralField
-from ..evaluation.images import atomic_path
-from ..nn.loss import LossConfig
+from ..nn.field import NeuralField
 from ..rt.hits import HitRecord
 from ..rt.rays import (FAR_ORIGIN_DIAGONALS, advance_far_origins, check_interval,
                        padded_box, slab_entry, validate_rays)
 from ..geometry.mesh import Mesh, NormalizeTransform
-from ..nn.network import NetworkConfig
-from ..nn.params import ParameterLayout
+from . import fileformat
+from .config import PRESETS, ModelConfig, _is_int, preset
+from .fileformat import FORMAT_VERSION, MAGIC, ModelFileError
 from .query import QueryEngine
 from ..rt.traverse import Traverser
-from ..geometry.voxelize import VoxelGrid, voxelize
-from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
+from ..geometry.voxelize import voxelize
 
 __all__ = ["PRESETS", "ModelConfig", "preset", "Model", "ModelFileError", "FORMAT_VERSION",
            "MAGIC", "PoseOutsideBoxError", "UnrepresentablePoseError"]
-
-PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
-FORMAT_VERSION = 1
-MAGIC = b"NIFCLMDL"
-_PREFIX = struct.Struct("<8sIQ")   # magic, format version, header bytes
-_DIGEST = 32
-
-
-class ModelFileError(ValueError):
-    """A model file that is not one, is truncated or corrupt, or does not match this code."""
 
 
 class PoseOutsideBoxError(ValueError):
@@ -114,107 +68,6 @@ class PoseOutsideBoxError(ValueError):
 
 class UnrepresentablePoseError(ValueError):
     """A pose whose deformation bends more within one voxel than the voxels can follow."""
-
-
-def _is_int(v):
-    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
-
-
-@dataclass(frozen=True)
-class ModelConfig(Config):
-    """Model configuration.
-
-    resolution:          voxel resolution ``R`` (default 32).
-    segments_per_query:  ``K`` segments per window (default 1).
-    distance_space:      ``"rest"`` (regress ``D_rest``) or ``"deformed"`` (the paper's ``D``).
-    normal_space:        ``"rest"`` (predict ``n_rest``, then ``J^{-T}``) or ``"deformed"``.
-    field:               :class:`~nif_cl.nn.field.FieldConfig`; its ``n_points``, ``n_flags`` and
-                         ``n_materials`` (and a given network's ``n_in``/``n_materials``) are
-                         set from ``K`` and the mesh by :meth:`resolved_field`.
-    static_pose:         train on one pose only (``lsnif-static``).
-    preset:              the preset's name, or None.
-    max_segments:        segment slots per ray of the model's :class:`Traverser`
-                         (``traverser()``, rounded up to a multiple of ``K``; default 32);
-                         the query engine walks rays window by window and needs no slots.
-
-    Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``field`` nests as the
-    FieldConfig's dict).
-    """
-
-    resolution: int = 32
-    segments_per_query: int = 1
-    distance_space: str = "rest"
-    normal_space: str = "rest"
-    field: FieldConfig = dc_field(default_factory=FieldConfig)
-    static_pose: bool = False
-    preset: str | None = None
-    max_segments: int = 32
-
-    def __post_init__(self):
-        if not _is_int(self.resolution) or not 3 <= int(self.resolution) <= 1024:
-            raise ValueError(f"ModelConfig.resolution must be an integer in [3, 1024], got "
-                             f"{self.resolution!r}")
-        if not _is_int(self.segments_per_query) or not 1 <= int(self.segments_per_query) <= 64:
-            raise ValueError(f"ModelConfig.segments_per_query must be an integer in [1, 64], "
-                             f"got {self.segments_per_query!r}")
-        if not _is_int(self.max_segments) or not 1 <= int(self.max_segments) <= 4096:
-            raise ValueError(f"ModelConfig.max_segments must be an integer in [1, 4096], got "
-                             f"{self.max_segments!r}")
-        object.__setattr__(self, "resolution", int(self.resolution))
-        object.__setattr__(self, "segments_per_query", int(self.segments_per_query))
-        object.__setattr__(self, "max_segments", int(self.max_segments))
-        if self.distance_space not in DISTANCE_SPACES:
-            raise ValueError(f"ModelConfig.distance_space must be one of {DISTANCE_SPACES}, "
-                             f"got {self.distance_space!r}")
-        if self.normal_space not in NORMAL_SPACES:
-            raise ValueError(f"ModelConfig.normal_space must be one of {NORMAL_SPACES}, got "
-                             f"{self.normal_space!r}")
-        if not isinstance(self.field, FieldConfig):
-            raise ValueError(f"ModelConfig.field must be a FieldConfig, got "
-                             f"{type(self.field).__name__}")
-        if not isinstance(self.static_pose, (bool, np.bool_)):
-            raise ValueError(f"ModelConfig.static_pose must be a bool, got {self.static_pose!r}")
-        object.__setattr__(self, "static_pose", bool(self.static_pose))
-        if self.preset is not None and self.preset not in PRESETS:
-            raise ValueError(f"ModelConfig.preset must be one of {PRESETS} or None, got "
-                             f"{self.preset!r}")
-
-    @property
-    def K(self) -> int:
-        return self.segments_per_query
-
-    def resolved_field(self, n_materials: int = 1) -> FieldConfig:
-        """The field config actually built: ``n_points = 2K``, ``n_flags = K``,
-        ``n_materials`` of the mesh (a given network's ``n_in``/``n_materials`` too)."""
-        K = self.K
-        f = dataclasses.replace(self.field, n_points=2 * K, n_flags=K,
-                                n_materials=int(n_materials), network=None)
-        if self.field.network is not None:
-            net = dataclasses.replace(self.field.network, n_in=f.n_in,
-                                      n_materials=int(n_materials))
-            f = dataclasses.replace(f, network=net)
-        return f
-
-
-def preset(name: str, **overrides) -> ModelConfig:
-    """The named preset (module docstring) with ``overrides`` (ModelConfig fields) applied."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
-    if name == "proposed":
-        base = ModelConfig(field=FieldConfig(), distance_space="rest", normal_space="rest",
-                           static_pose=False, preset=name)
-    else:
-        enc = EncodingConfig(n_frequencies=0)
-        # the network's n_in and n_materials are placeholders here (FieldConfig's default
-        # n_points=2, n_flags=1); resolved_field sets them for the model's K and mesh
-        fc = FieldConfig(encoding=enc, loss=LossConfig.baseline(),
-                         network=NetworkConfig.baseline(n_in=enc.n_output_dims(2) + 1))
-        base = ModelConfig(field=fc, distance_space="deformed", normal_space="rest",
-                           static_pose=(name == "lsnif-static"), preset=name)
-    bad = sorted(set(overrides) - {f.name for f in dataclasses.fields(ModelConfig)})
-    if bad:
-        raise ValueError(f"unknown ModelConfig field(s) {bad} in preset overrides")
-    return dataclasses.replace(base, **overrides)
 
 
 def _identity_transform(R):
@@ -611,81 +464,22 @@ class Model:
         return d
 
     # ------------------------------------------------------------------ save / load
-    def _header(self) -> dict:
-        vx = self.voxels
-        return {
-            "format": "nif_cl.Model",
-            "format_version": FORMAT_VERSION,
-            "config": self.config.to_dict(),
-            "field_config": self.field_config.to_dict(),
-            "deformation": self.deformation.to_json(),
-            "transform": self.transform.to_json(),
-            "n_materials": self.n_materials,
-            "material_names": self.material_names,
-            "mesh_name": None if self.mesh is None else getattr(self.mesh, "name", None),
-            "seed": self.seed,
-            "voxels": {"resolution": int(vx.resolution), "eps": float(vx.eps),
-                       "solid": bool(vx.solid), "n_occupied": int(vx.n_occupied),
-                       "n_triangles": -1 if vx.n_triangles is None else int(vx.n_triangles),
-                       "occupancy_bits": base64.b64encode(
-                           np.packbits(vx.occupancy.ravel()).tobytes()).decode("ascii")},
-            "params": {"dtype": "float32", "byteorder": "little",
-                       "count": int(self.field.buffer_size),
-                       "layout": self.field.layout.to_dict()},
-            "training": _jsonable(self.training),
-        }
-
     def to_bytes(self) -> bytes:
-        header = json.dumps(self._header(), sort_keys=True).encode("utf-8")
-        params = np.ascontiguousarray(self.field.get_params(), dtype="<f4").tobytes()
-        body = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header)) + header + params
-        return body + hashlib.sha256(body).digest()
+        """The bytes of this model's file (:func:`nif_cl.model.fileformat.to_bytes`)."""
+        return fileformat.to_bytes(self)
 
     def save(self, path) -> Path:
-        """Write the model file atomically (module docstring); returns the path."""
-        p = Path(path)
-        data = self.to_bytes()
-        with atomic_path(p) as tmp:
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-        return p
+        """Write the model file atomically (:mod:`nif_cl.model.fileformat`); returns the path."""
+        return fileformat.write(self, path)
 
     @classmethod
     def load(cls, path, queue=None, mesh=None) -> "Model":
-        """Read a model file (module docstring); ``mesh`` (optional) is attached
-        (:meth:`attach_mesh`).
-
-        The read is bounded: ``path`` must be a regular file (a device such as ``/dev/zero``,
-        a fifo or a socket is refused before it is opened) of at most 4 GiB (``2**32`` bytes,
-        far above any model this code builds); the fixed prefix is read and checked (magic,
-        version, declared header size against the file size) before the rest, and no more
-        than the file's size is read.  Any of these failures is a :class:`ModelFileError`; a
+        """Read a model file (:mod:`nif_cl.model.fileformat`); ``mesh`` (optional) is attached
+        (:meth:`attach_mesh`).  The read is bounded (:func:`~nif_cl.model.fileformat.read`:
+        a regular file of at most 4 GiB); any failure is a :class:`ModelFileError`, a
         missing file raises ``FileNotFoundError``."""
-        import os
-        import stat
-
-        max_bytes = 1 << 32
         p = Path(path)
-        try:
-            st = os.stat(p)
-            if not stat.S_ISREG(st.st_mode):
-                kind = "a directory" if stat.S_ISDIR(st.st_mode) else \
-                    "a device, fifo or socket"
-                raise ModelFileError(f"{p}: not a model file: it is {kind}, not a regular file")
-            if st.st_size > max_bytes:
-                raise ModelFileError(f"{p}: {st.st_size} bytes is larger than any model file "
-                                     f"(at most {max_bytes} bytes = 4 GiB)")
-            with open(p, "rb") as f:
-                size = os.fstat(f.fileno()).st_size
-                head = f.read(_PREFIX.size + _DIGEST)
-                _parse(head, str(p), file_size=size)   # prefix checks only
-                rest = max(0, min(size, max_bytes) - len(head)) + 1  # +1: a grown file is caught
-                data = head + f.read(rest)
-        except (FileNotFoundError, ModelFileError):
-            raise
-        except OSError as exc:
-            raise ModelFileError(f"{p}: cannot read the model file ({exc})") from None
+        data = fileformat.read(p)
         model = cls.from_bytes(data, queue=queue, name=str(p))
         if mesh is not None:
             model.attach_mesh(mesh)
@@ -695,217 +489,22 @@ class Model:
     def from_bytes(cls, data: bytes, queue=None, name="model") -> "Model":
         """The model in ``data`` (the bytes of a model file).  Every malformed part -- the
         framing, the checksum, a header field of the wrong type or value, configs that do
-        not rebuild the stored layout -- raises :class:`ModelFileError` naming it.
-
-        Nothing the header declares is built before it is checked: the parameter layout
-        the configs imply is computed from the configs alone and must equal the stored
-        layout, which must describe exactly the stored floats; only then is the network
-        allocated.  Header values are range-checked too: ``voxels.resolution`` in
-        ``[1, 2048]`` and equal to the config's, ``voxels.eps`` finite, ``>= 0`` and below
-        half a voxel (as :func:`~nif_cl.geometry.voxelize.voxelize` requires),
-        ``voxels.n_triangles >= -1``, ``transform.resolution`` an integer equal to the voxel
-        resolution, ``transform.scale`` a number, ``seed >= 0``, ``n_materials >= 1``."""
-        from types import SimpleNamespace
-
-        from ..nn.encoding import Encoding
-        from ..nn.loss import Loss
-        from ..nn.network import Network
-        from ..reference import mlp as ref_mlp
-
-        hdr, params = _parse(data, name)
-
-        kinds = {dict: "a JSON object", int: "an integer", str: "a string",
-                 bool: "true or false", (int, float): "a number"}
-
-        def need(v, kind, what):
-            ok = (isinstance(v, kind) and not isinstance(v, bool)) if kind is not bool \
-                else isinstance(v, bool)
-            if not ok:
-                raise ModelFileError(f"{name}: the header's {what} must be {kinds[kind]}, "
-                                     f"got {v!r:.80}")
-            return v
-
-        def implied_layout(fc):
-            """The layout ``NeuralField(fc)`` builds (encoding, mlp, loss blocks, in that
-            order, with the components' own groups), from the configs alone: no buffer is
-            allocated and no kernel is built."""
-            net = fc.resolved_network()
-            enc = SimpleNamespace(n_params=fc.encoding.n_params,
-                                  param_group=Encoding.param_group)
-            enc.param_blocks = Encoding.param_blocks.fget(enc)
-            ml = ref_mlp.layout(net)
-            mlp = SimpleNamespace(n_params=ml.n_params, layout=ml, config=net)
-            mlp.param_blocks = Network.param_blocks.fget(mlp)
-            lay = ParameterLayout()
-            lay.add_component("encoding", enc)
-            lay.add_component("mlp", mlp)
-            lay.add_component("loss", Loss(fc.loss))
-            return lay
-
-        def invalid(exc):
-            what = f"missing field {exc}" if isinstance(exc, KeyError) else \
-                f"{type(exc).__name__}: {exc}"
-            return ModelFileError(f"{name}: the header does not describe a valid model "
-                                  f"({what})")
-
-        header_errors = (KeyError, TypeError, ValueError, AttributeError, IndexError,
-                         OverflowError)
+        not rebuild the stored layout -- raises :class:`ModelFileError` naming it; nothing
+        the header declares is built before it is checked
+        (:func:`~nif_cl.model.fileformat.decode`)."""
+        f = fileformat.decode(data, name)
         try:
-            config = ModelConfig.from_dict(need(hdr["config"], dict, "config"))
-            deformation = deformation_from_json(hdr["deformation"])
-            trh = need(hdr["transform"], dict, "transform")
-            need(trh["scale"], (int, float), "transform.scale")
-            tres = need(trh["resolution"], int, "transform.resolution")
-            transform = NormalizeTransform.from_json(trh)
-            vxh = need(hdr["voxels"], dict, "voxels")
-            R = need(vxh["resolution"], int, "voxels.resolution")
-            if not 1 <= R <= 2048:
-                raise ModelFileError(f"{name}: the header's voxel resolution {R} is outside "
-                                     "[1, 2048]")
-            if R != config.resolution:
-                raise ModelFileError(f"{name}: the header's voxel resolution {R} differs from "
-                                     f"the config's resolution {config.resolution}")
-            if tres != R:
-                raise ModelFileError(f"{name}: the header's transform.resolution {tres} "
-                                     f"differs from the voxel resolution {R}")
-            eps = float(need(vxh["eps"], (int, float), "voxels.eps"))
-            if not (math.isfinite(eps) and eps >= 0 and eps * R < 0.5):
-                raise ModelFileError(f"{name}: the header's voxels.eps {eps!r} must be finite, "
-                                     f">= 0 and below half a voxel (1/(2R) = {0.5 / R:.6g})")
-            nt = need(vxh.get("n_triangles", -1), int, "voxels.n_triangles")
-            if nt < -1:
-                raise ModelFileError(f"{name}: the header's voxels.n_triangles must be >= 0 "
-                                     f"(or -1: unknown), got {nt}")
-            solid = need(vxh["solid"], bool, "voxels.solid")
-            n_occ = need(vxh["n_occupied"], int, "voxels.n_occupied")
-            n_mat = need(hdr["n_materials"], int, "n_materials")
-            if n_mat < 1:
-                raise ModelFileError(f"{name}: the header's n_materials must be >= 1, got "
-                                     f"{n_mat}")
-            names = hdr.get("material_names")
-            if names is not None and not (isinstance(names, list) and len(names) == n_mat
-                                          and all(isinstance(x, str) for x in names)):
-                raise ModelFileError(f"{name}: the header's material_names must be a list of "
-                                     f"{n_mat} strings, got {names!r:.80}")
-            seed = need(hdr.get("seed", 0), int, "seed")
-            if seed < 0:
-                raise ModelFileError(f"{name}: the header's seed must be >= 0, got {seed}")
-            training = hdr.get("training")
-            if training is not None:
-                need(training, dict, "training")
-            stored_field = FieldConfig.from_dict(need(hdr["field_config"], dict,
-                                                      "field_config"))
-            stored_layout = ParameterLayout.from_dict(need(hdr["params"]["layout"], dict,
-                                                           "params.layout"))
-            field_config = config.resolved_field(n_mat)
-            layout = implied_layout(field_config)
+            model = cls(None, f.deformation, f.config, queue, seed=f.seed,
+                        _voxels=f.voxels, _transform=f.transform, _n_materials=f.n_materials,
+                        _material_names=f.material_names)
         except ModelFileError:
             raise
-        except header_errors as exc:
-            raise invalid(exc) from None
-        # check the declared network against the stored floats BEFORE building it
-        if field_config != stored_field:
-            raise ModelFileError(f"{name}: the stored field config does not match the one this "
-                                 "nif_cl builds from the model config")
-        if stored_layout.n_params != params.size:
-            raise ModelFileError(f"{name}: the stored parameter layout describes "
-                                 f"{stored_layout.n_params} floats, the file holds {params.size}")
-        if layout != stored_layout:
-            raise ModelFileError(f"{name}: the parameters ({params.size} floats) do not match "
-                                 f"the network this config builds ({layout.n_params})")
-        if not np.isfinite(params).all():
-            raise ModelFileError(f"{name}: the parameters hold non-finite values")
-        try:
-            bits = np.frombuffer(base64.b64decode(need(vxh["occupancy_bits"], str,
-                                                       "voxels.occupancy_bits"),
-                                                  validate=True), dtype=np.uint8)
-            if bits.size != (R ** 3 + 7) // 8:
-                raise ModelFileError(f"{name}: the occupancy has {bits.size} bytes, resolution "
-                                     f"{R} needs {(R ** 3 + 7) // 8}")
-            occ = np.unpackbits(bits, count=R ** 3).astype(bool).reshape(R, R, R)
-            voxels = VoxelGrid(R, occ, eps=eps, solid=solid,
-                               n_triangles=None if nt < 0 else nt)
-            if voxels.n_occupied != n_occ:
-                raise ModelFileError(f"{name}: the occupancy has {voxels.n_occupied} voxels, the "
-                                     f"header says {n_occ}")
-            model = cls(None, deformation, config, queue, seed=seed,
-                        _voxels=voxels, _transform=transform, _n_materials=n_mat,
-                        _material_names=names)
-        except ModelFileError:
-            raise
-        except header_errors as exc:
-            raise invalid(exc) from None
-        if model.field.layout != stored_layout or model.field.buffer_size != params.size:
+        except fileformat.HEADER_ERRORS as exc:
+            raise fileformat.invalid_header(name, exc) from None
+        params = f.params
+        if model.field.layout != f.layout or model.field.buffer_size != params.size:
             raise ModelFileError(f"{name}: the parameters ({params.size} floats) do not match "
                                  f"the network this config builds ({model.field.buffer_size})")
         model.field.set_params(params)
-        model.training = dict(training or {})
+        model.training = dict(f.training or {})
         return model
-
-
-def _parse(data: bytes, name: str, file_size=None):
-    """Check a model file's framing and checksum; returns ``(header dict, params)``.
-
-    With ``file_size`` (the size of the whole file), ``data`` may be just its first bytes:
-    only the prefix is checked (size, magic, version, declared header size against
-    ``file_size``) and ``None`` is returned."""
-    n = len(data) if file_size is None else int(file_size)
-    if n < _PREFIX.size + _DIGEST or len(data) < _PREFIX.size:
-        raise ModelFileError(f"{name}: truncated or not a nif_cl model file ({n} bytes)")
-    magic, version, hlen = _PREFIX.unpack_from(data, 0)
-    if magic != MAGIC:
-        raise ModelFileError(f"{name}: not a nif_cl model file (bad magic {magic!r})")
-    if version != FORMAT_VERSION:
-        raise ModelFileError(f"{name}: model file format version {version}, this nif_cl reads "
-                             f"version {FORMAT_VERSION}")
-    if _PREFIX.size + hlen + _DIGEST > n:
-        raise ModelFileError(f"{name}: truncated: the header alone needs "
-                             f"{_PREFIX.size + hlen + _DIGEST} bytes, the file has {n}")
-    if file_size is not None:
-        return None
-    hdr = None
-    count = None
-    try:
-        hdr = json.loads(data[_PREFIX.size:_PREFIX.size + hlen].decode("utf-8"))
-        c = hdr["params"]["count"]
-        if isinstance(c, int) and not isinstance(c, bool) and c >= 0:
-            count = c
-    except (ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError, RecursionError):
-        count = None
-    if count is not None:
-        want = _PREFIX.size + hlen + 4 * count + _DIGEST
-        if n < want:
-            raise ModelFileError(f"{name}: truncated: {n} bytes, the header describes {want}")
-        if n > want:
-            raise ModelFileError(f"{name}: {n - want} unexpected bytes after the end of the "
-                                 "model (corrupt)")
-    body, digest = data[:-_DIGEST], data[-_DIGEST:]
-    if hashlib.sha256(body).digest() != digest:
-        raise ModelFileError(f"{name}: checksum mismatch: the file is corrupt (sha256 of its "
-                             "contents differs from the one stored in it)")
-    if not isinstance(hdr, dict) or count is None:
-        raise ModelFileError(f"{name}: the header is not a JSON object with a params count "
-                             "(an integer >= 0)")
-    if hdr.get("format") != "nif_cl.Model" or hdr.get("format_version") != FORMAT_VERSION:
-        raise ModelFileError(f"{name}: header format {hdr.get('format')!r} version "
-                             f"{hdr.get('format_version')!r} does not match the file's")
-    off = _PREFIX.size + hlen
-    params = np.frombuffer(data, dtype="<f4", count=count, offset=off).astype(np.float32)
-    return hdr, params
-
-
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (np.floating, float)):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    if isinstance(v, (np.bool_,)):
-        return bool(v)
-    return v

@@ -1,0 +1,135 @@
+"""The model's configuration (:class:`ModelConfig`) and its presets (:func:`preset`,
+:data:`PRESETS`, DESIGN "Variants"); the model itself is :mod:`nif_cl.model.model`.
+
+Presets (:func:`preset`), every difference a field of :class:`ModelConfig` /
+:class:`~nif_cl.nn.field.FieldConfig`:
+
+* ``"proposed"``: pose distribution, PE∘grid (``F = 3``), ReLU distance head + log-MSE,
+  uncertainty weighting, ``distance_space = normal_space = "rest"``.
+* ``"deformed-baseline"``: pose distribution, grid-only encoding (``F = 0``), LSNIF's loss
+  (:meth:`LossConfig.baseline`: fixed equal weights) and sigmoid distance head
+  (``max_distance``, :meth:`NetworkConfig.baseline`), ``distance_space = "deformed"``.
+  ``normal_space`` stays ``"rest"``: DESIGN lists only the encoding, the loss and the
+  distance head/space as the baseline's differences (the rest-space supervision is the
+  deformation-aware pipeline both share).
+* ``"lsnif-static"``: the deformed baseline trained on ONE pose (``static_pose = True``: the
+  family's identity pose, else its default pose).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field as dc_field
+
+import numpy as np
+
+from ..config import Config
+from ..nn.encoding import EncodingConfig
+from ..nn.field import FieldConfig
+from ..nn.loss import LossConfig
+from ..nn.network import NetworkConfig
+from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
+
+__all__ = ["PRESETS", "ModelConfig", "preset"]
+
+PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
+
+
+def _is_int(v):
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+@dataclass(frozen=True)
+class ModelConfig(Config):
+    """Model configuration.
+
+    resolution:          voxel resolution ``R`` (default 32).
+    segments_per_query:  ``K`` segments per window (default 1).
+    distance_space:      ``"rest"`` (regress ``D_rest``) or ``"deformed"`` (the paper's ``D``).
+    normal_space:        ``"rest"`` (predict ``n_rest``, then ``J^{-T}``) or ``"deformed"``.
+    field:               :class:`~nif_cl.nn.field.FieldConfig`; its ``n_points``, ``n_flags`` and
+                         ``n_materials`` (and a given network's ``n_in``/``n_materials``) are
+                         set from ``K`` and the mesh by :meth:`resolved_field`.
+    static_pose:         train on one pose only (``lsnif-static``).
+    preset:              the preset's name, or None.
+    max_segments:        segment slots per ray of the model's :class:`Traverser`
+                         (``traverser()``, rounded up to a multiple of ``K``; default 32);
+                         the query engine walks rays window by window and needs no slots.
+
+    Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``field`` nests as the
+    FieldConfig's dict).
+    """
+
+    resolution: int = 32
+    segments_per_query: int = 1
+    distance_space: str = "rest"
+    normal_space: str = "rest"
+    field: FieldConfig = dc_field(default_factory=FieldConfig)
+    static_pose: bool = False
+    preset: str | None = None
+    max_segments: int = 32
+
+    def __post_init__(self):
+        if not _is_int(self.resolution) or not 3 <= int(self.resolution) <= 1024:
+            raise ValueError(f"ModelConfig.resolution must be an integer in [3, 1024], got "
+                             f"{self.resolution!r}")
+        if not _is_int(self.segments_per_query) or not 1 <= int(self.segments_per_query) <= 64:
+            raise ValueError(f"ModelConfig.segments_per_query must be an integer in [1, 64], "
+                             f"got {self.segments_per_query!r}")
+        if not _is_int(self.max_segments) or not 1 <= int(self.max_segments) <= 4096:
+            raise ValueError(f"ModelConfig.max_segments must be an integer in [1, 4096], got "
+                             f"{self.max_segments!r}")
+        object.__setattr__(self, "resolution", int(self.resolution))
+        object.__setattr__(self, "segments_per_query", int(self.segments_per_query))
+        object.__setattr__(self, "max_segments", int(self.max_segments))
+        if self.distance_space not in DISTANCE_SPACES:
+            raise ValueError(f"ModelConfig.distance_space must be one of {DISTANCE_SPACES}, "
+                             f"got {self.distance_space!r}")
+        if self.normal_space not in NORMAL_SPACES:
+            raise ValueError(f"ModelConfig.normal_space must be one of {NORMAL_SPACES}, got "
+                             f"{self.normal_space!r}")
+        if not isinstance(self.field, FieldConfig):
+            raise ValueError(f"ModelConfig.field must be a FieldConfig, got "
+                             f"{type(self.field).__name__}")
+        if not isinstance(self.static_pose, (bool, np.bool_)):
+            raise ValueError(f"ModelConfig.static_pose must be a bool, got {self.static_pose!r}")
+        object.__setattr__(self, "static_pose", bool(self.static_pose))
+        if self.preset is not None and self.preset not in PRESETS:
+            raise ValueError(f"ModelConfig.preset must be one of {PRESETS} or None, got "
+                             f"{self.preset!r}")
+
+    @property
+    def K(self) -> int:
+        return self.segments_per_query
+
+    def resolved_field(self, n_materials: int = 1) -> FieldConfig:
+        """The field config actually built: ``n_points = 2K``, ``n_flags = K``,
+        ``n_materials`` of the mesh (a given network's ``n_in``/``n_materials`` too)."""
+        K = self.K
+        f = dataclasses.replace(self.field, n_points=2 * K, n_flags=K,
+                                n_materials=int(n_materials), network=None)
+        if self.field.network is not None:
+            net = dataclasses.replace(self.field.network, n_in=f.n_in,
+                                      n_materials=int(n_materials))
+            f = dataclasses.replace(f, network=net)
+        return f
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    """The named preset (module docstring) with ``overrides`` (ModelConfig fields) applied."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    if name == "proposed":
+        base = ModelConfig(field=FieldConfig(), distance_space="rest", normal_space="rest",
+                           static_pose=False, preset=name)
+    else:
+        enc = EncodingConfig(n_frequencies=0)
+        # the network's n_in and n_materials are placeholders here (FieldConfig's default
+        # n_points=2, n_flags=1); resolved_field sets them for the model's K and mesh
+        fc = FieldConfig(encoding=enc, loss=LossConfig.baseline(),
+                         network=NetworkConfig.baseline(n_in=enc.n_output_dims(2) + 1))
+        base = ModelConfig(field=fc, distance_space="deformed", normal_space="rest",
+                           static_pose=(name == "lsnif-static"), preset=name)
+    bad = sorted(set(overrides) - {f.name for f in dataclasses.fields(ModelConfig)})
+    if bad:
+        raise ValueError(f"unknown ModelConfig field(s) {bad} in preset overrides")
+    return dataclasses.replace(base, **overrides)
