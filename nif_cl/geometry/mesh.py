@@ -1,8 +1,8 @@
 """Triangle meshes: per-face attributes, albedo lookup and normalization into the rest cube
-(DESIGN §1, CONVENTIONS "Mesh").  Loading a mesh (:func:`load_mesh`) is
+(docs/design.md §1, CONVENTIONS "Mesh").  Loading a mesh (:func:`load_mesh`) is
 :mod:`nif_cl.geometry.mesh_io`; its names are re-exported here.
 
-A choice made here where DESIGN and the paper are silent (also stated where it applies):
+A choice made here where docs/design.md and the paper are silent (also stated where it applies):
 
 * **Texture sampling** (:func:`sample_texture`): bilinear between the four nearest texel
   centres, wrap-around (repeat) on both axes, OBJ/OpenGL UV convention: ``u`` to the

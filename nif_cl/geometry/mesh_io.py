@@ -1,4 +1,4 @@
-"""Loading triangle meshes into a :class:`~nif_cl.geometry.mesh.Mesh` (DESIGN §1, CONVENTIONS
+"""Loading triangle meshes into a :class:`~nif_cl.geometry.mesh.Mesh` (docs/design.md §1, CONVENTIONS
 "Mesh"): :func:`load_mesh`, with the file checks and the assembly of a Mesh from the parts of
 a trimesh scene.  :mod:`nif_cl.geometry.mesh` re-exports its public names.
 
@@ -6,7 +6,7 @@ a trimesh scene.  :mod:`nif_cl.geometry.mesh` re-exports its public names.
 takes a ``trimesh.Trimesh``, a ``trimesh.Scene``, a ``(vertices, faces)`` tuple or an
 existing ``Mesh``) and returns a ``Mesh`` of flat float64 / int64 arrays.
 
-Choices made here where DESIGN and the paper are silent (each is also stated where it
+Choices made here where docs/design.md and the paper are silent (each is also stated where it
 applies):
 
 * **Materials.** Files are read with ``trimesh.load_scene(process=False)``: trimesh keeps

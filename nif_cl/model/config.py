@@ -1,5 +1,5 @@
 """The model's configuration (:class:`ModelConfig`) and its presets (:func:`preset`,
-:data:`PRESETS`, DESIGN "Variants"); the model itself is :mod:`nif_cl.model.model`.
+:data:`PRESETS`, docs/design.md §15 "Variants"); the model itself is :mod:`nif_cl.model.model`.
 
 Presets (:func:`preset`), every difference a field of :class:`ModelConfig` /
 :class:`~nif_cl.nn.field.FieldConfig`:
@@ -9,7 +9,7 @@ Presets (:func:`preset`), every difference a field of :class:`ModelConfig` /
 * ``"deformed-baseline"``: pose distribution, grid-only encoding (``F = 0``), LSNIF's loss
   (:meth:`LossConfig.baseline`: fixed equal weights) and sigmoid distance head
   (``max_distance``, :meth:`NetworkConfig.baseline`), ``distance_space = "deformed"``.
-  ``normal_space`` stays ``"rest"``: DESIGN lists only the encoding, the loss and the
+  ``normal_space`` stays ``"rest"``: docs/design.md lists only the encoding, the loss and the
   distance head/space as the baseline's differences (the rest-space supervision is the
   deformation-aware pipeline both share).
 * ``"lsnif-static"``: the deformed baseline trained on ONE pose (``static_pose = True``: the

@@ -1,5 +1,5 @@
 """The model: a voxelized rest mesh, a deformation family and a :class:`~nif_cl.nn.field.NeuralField`,
-with ray queries (DESIGN §9, §13).  Its configuration and presets are
+with ray queries (docs/design.md §9, §13).  Its configuration and presets are
 :mod:`nif_cl.model.config`, its checksummed file :mod:`nif_cl.model.fileformat` (both
 re-exported here).
 
