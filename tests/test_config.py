@@ -170,11 +170,15 @@ def test_nested_without_tags_and_with_a_wrong_tag():
 
 def test_committed_model_file_dicts_come_back_exactly():
     """The configs of tests/data/model_v1_small.nif (written before the base): from_dict
-    accepts them and to_dict writes them again key for key, so files keep their bytes."""
+    accepts them and to_dict writes them again key for key, so files keep their bytes.
+    (ModelConfig.hit_threshold came later: the old file has no such key, and it loads with
+    the default 0.5, the threshold that file was made with.)"""
     raw = (DATA / "model_v1_small.nif").read_bytes()
     _, _, n = struct.unpack("<8sIQ", raw[:20])
     hdr = json.loads(raw[20:20 + n])
-    assert ModelConfig.from_dict(hdr["config"]).to_dict() == hdr["config"]
+    assert "hit_threshold" not in hdr["config"]
+    assert ModelConfig.from_dict(hdr["config"]).to_dict() == {**hdr["config"],
+                                                              "hit_threshold": 0.5}
     assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == hdr["field_config"]
     tc = hdr["training"]["train_config"]
     assert TrainConfig.from_dict(tc).to_dict() == tc

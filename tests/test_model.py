@@ -349,3 +349,25 @@ def test_corrupt_files_rejected(saved, tmp_path):
     with pytest.raises(FileNotFoundError):
         Model.load(tmp_path / "missing.nif")
     assert issubclass(ModelFileError, ValueError)
+
+
+def test_hit_threshold_config(model):
+    """ModelConfig.hit_threshold reaches the query engine (rebuilt when the config changes)
+    and moves the decisions: a lower threshold decides at least as many rays."""
+    import dataclasses
+
+    rng = np.random.default_rng(41)
+    theta = np.array([0.7])
+    o, d, tmin, _ = rays_for(model, theta, 2000, rng, (0.6, 0.2, 0.2))
+    base_cfg = model.config
+    try:
+        a = model.intersect(o, d, theta, tmin=tmin)
+        model.config = dataclasses.replace(base_cfg, hit_threshold=0.2)
+        assert model.query_engine().hit_threshold == float(np.float32(0.2))
+        b = model.intersect(o, d, theta, tmin=tmin)
+        assert b["hit"].sum() >= a["hit"].sum()
+        assert (b["hit"] | ~a["hit"]).all()      # a hit at 0.5 stays a hit at 0.2
+    finally:
+        model.config = base_cfg
+    with pytest.raises(ValueError, match="hit_threshold must be a number in"):
+        dataclasses.replace(base_cfg, hit_threshold=0.0)

@@ -54,6 +54,10 @@ class ModelConfig(Config):
     max_segments:        segment slots per ray of the model's :class:`Traverser`
                          (``traverser()``, rounded up to a multiple of ``K``; default 32);
                          the query engine walks rays window by window and needs no slots.
+    hit_threshold:       a window decides its ray when the network's ``p(hit)`` exceeds this
+                         (default 0.5; compared in float32), in :meth:`Model.intersect`,
+                         ``occluded`` and everything built on them.  Model files without it
+                         (written before it existed) load with 0.5.
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``field`` nests as the
     FieldConfig's dict).
@@ -67,6 +71,7 @@ class ModelConfig(Config):
     static_pose: bool = False
     preset: str | None = None
     max_segments: int = 32
+    hit_threshold: float = 0.5
 
     def __post_init__(self):
         if not _is_int(self.resolution) or not 3 <= int(self.resolution) <= 1024:
@@ -93,6 +98,12 @@ class ModelConfig(Config):
         if not isinstance(self.static_pose, (bool, np.bool_)):
             raise ValueError(f"ModelConfig.static_pose must be a bool, got {self.static_pose!r}")
         object.__setattr__(self, "static_pose", bool(self.static_pose))
+        if isinstance(self.hit_threshold, (bool, np.bool_)) or \
+                not isinstance(self.hit_threshold, (int, float, np.integer, np.floating)) or \
+                not 0.0 < float(self.hit_threshold) < 1.0:
+            raise ValueError(f"ModelConfig.hit_threshold must be a number in (0, 1), got "
+                             f"{self.hit_threshold!r}")
+        object.__setattr__(self, "hit_threshold", float(self.hit_threshold))
         if self.preset is not None and self.preset not in PRESETS:
             raise ValueError(f"ModelConfig.preset must be one of {PRESETS} or None, got "
                              f"{self.preset!r}")

@@ -354,9 +354,11 @@ class Model:
         on first use; made again when either is replaced)."""
         tr = self.traverser()
         e = self._engine
-        if e is None or e.traverser is not tr or e.field is not self.field:
-            cfg = self.config
-            e = QueryEngine(tr, self.field, self.K, cfg.distance_space, cfg.normal_space)
+        cfg = self.config
+        if e is None or e.traverser is not tr or e.field is not self.field or \
+                e.hit_threshold != float(np.float32(cfg.hit_threshold)):
+            e = QueryEngine(tr, self.field, self.K, cfg.distance_space, cfg.normal_space,
+                            hit_threshold=cfg.hit_threshold)
             self._engine = e
         return e
 
