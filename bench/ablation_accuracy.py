@@ -25,7 +25,14 @@ Rows (``--rows``):
 * ``K2``: windows of 2 segments (``segments_per_query=2``);
 * ``grazing``: more secondary rays in training (``secondary_fraction`` 0.2 -> 0.35, outside-in
   0.6 -> 0.45);
-* ``cosine+K2``: both.
+* ``cosine+K2``, ``cosine+grazing``: combinations;
+* ``L4T15``: 4 hash levels (N0 64, scale 2) with 2^15 entries each (the same table bytes as
+  the default 2 levels x 2^16), for the texture detail of the default scene;
+* ``lr2x``: twice the learning rate (with ``cosine``: ``cosine+lr2x``).
+
+``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
+thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
+``<row>@<threshold>``.  ``--save DIR`` keeps each trained model (``DIR/<row>.nif``).
 """
 from __future__ import annotations
 
@@ -55,6 +62,7 @@ from nif_cl.training.dataset import DatasetConfig  # noqa: E402
 from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 ROWS = ("baseline", "cosine", "K2", "grazing", "cosine+K2")
+EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -73,8 +81,15 @@ def row_configs(name, resolution, steps):
             cfg = dataclasses.replace(cfg, segments_per_query=2)
         elif part == "grazing":
             ds = dataclasses.replace(ds, outside_fraction=0.45, secondary_fraction=0.35)
+        elif part == "L4T15":
+            enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
+        elif part == "lr2x":
+            opt = cfg.field.optimizer
+            opt = dataclasses.replace(opt, learning_rate=2 * opt.learning_rate)
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, optimizer=opt))
         else:
-            raise ValueError(f"unknown row part {part!r}; rows: {', '.join(ROWS)}")
+            raise ValueError(f"unknown row part {part!r}; rows: {', '.join(ROWS + EXTRA_ROWS)}")
     return cfg, ds
 
 
@@ -89,42 +104,58 @@ def angles(a, b):
     return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), (a * b).sum(1)))
 
 
-def measure(model, rest, poses, rays, image_size, q):
-    R = model.resolution
+def references(model, rest, poses, rays, image_size, q):
+    """The exact and linearized answers of every evaluation ray, and the exact image."""
     vox = model.voxels
     trav = Traverser(vox, q)
     gt = GroundTruth(vox, rest, q)
-    rows, ang_pred, ang_lin, t_query = [], [], [], 0.0
+    refs = []
     for th, (o, d, _) in zip(poses, rays):
+        ex = trace_reference(rest, model.deformation, th, o, d, queue=q)
+        trav.set_pose(model.deformation, th)
+        refs.append((ex, ev.linearized_reference(trav, gt, o, d)))
+    cam = camera_for(vox, model.deformation, poses[:1], image_size)
+    img_ref = render.render_reference(rest, model.deformation, poses[0], cam, queue=q)
+    return refs, cam, img_ref
+
+
+KEYS = ("normal_deg", "distance_mae_voxels", "hit_accuracy", "false_miss_rate",
+        "false_hit_rate", "albedo_psnr", "material_accuracy")
+
+
+def measure(model, poses, rays, refs, cam, img_ref):
+    R = model.resolution
+    rows, ang_pred, ang_lin, t_query = [], [], [], 0.0
+    for th, (o, d, _), (ex, lin) in zip(poses, rays, refs):
         t0 = time.perf_counter()
         pred = model.trace(o, d, th)
         t_query += time.perf_counter() - t0
-        ex = trace_reference(rest, model.deformation, th, o, d, queue=q)
-        trav.set_pose(model.deformation, th)
-        lin = ev.linearized_reference(trav, gt, o, d)
-        m_pred = metrics.compare(pred, ex, R)
-        m_lin = metrics.compare(lin, ex, R)
         both = pred["hit"] & ex["hit"]
         ang_pred.append(angles(pred["normal"][both], ex["normal"][both]))
         lb = lin["hit"] & ex["hit"]
         ang_lin.append(angles(lin["normal"][lb], ex["normal"][lb]))
-        rows.append((m_pred, m_lin))
-    keys = ("normal_deg", "distance_mae_voxels", "hit_accuracy", "false_miss_rate",
-            "false_hit_rate", "albedo_psnr", "material_accuracy")
-    out = {k: float(np.mean([r[0][k] for r in rows])) for k in keys}
+        rows.append((metrics.compare(pred, ex, R), metrics.compare(lin, ex, R)))
+    out = {k: float(np.mean([r[0][k] for r in rows])) for k in KEYS}
     out["normal_deg_p95"] = p95(ang_pred)
-    lin = {k: float(np.mean([r[1][k] for r in rows])) for k in keys}
+    lin = {k: float(np.mean([r[1][k] for r in rows])) for k in KEYS}
     lin["normal_deg_p95"] = p95(ang_lin)
-    n_rays = sum(len(r[0]) for r in rays)
-    out["query_rays_per_s"] = n_rays / t_query
-    # one image of the first held-out pose
-    cam = camera_for(vox, model.deformation, poses[:1], image_size)
+    out["query_rays_per_s"] = sum(len(r[0]) for r in rays) / t_query
     img = render.render(model, cam, poses[0])
-    ref = render.render_reference(rest, model.deformation, poses[0], cam, queue=q)
-    im = render.image_metrics(img, ref)
+    im = render.image_metrics(img, img_ref)
     out.update({f"image_{k}": v for k, v in im.items()})
     out["isolated_holes_per_million"] = im["isolated_holes_per_million"]
     return out, lin
+
+
+def report(name, m, lin):
+    print(f"{name:>16}: normal {m['normal_deg']:.2f} (p95 {m['normal_deg_p95']:.1f}) deg, "
+          f"distance {m['distance_mae_voxels']:.3f} vox, hit {m['hit_accuracy']:.4f}, false "
+          f"miss {m['false_miss_rate']:.4f}, false hit {m['false_hit_rate']:.4f}, holes/M "
+          f"{m['isolated_holes_per_million']:.0f}, albedo PSNR {m['albedo_psnr']:.1f}, "
+          f"material {m['material_accuracy']:.3f}, {m['model_bytes'] / 1e3:.0f} KB, "
+          f"{m['query_rays_per_s'] / 1e3:.0f} k rays/s, train {m['train_s']:.0f} s | "
+          f"linearized: normal {lin['normal_deg']:.2f}, hit {lin['hit_accuracy']:.4f}",
+          flush=True)
 
 
 def main(argv=None):
@@ -139,6 +170,9 @@ def main(argv=None):
     ap.add_argument("--rays", type=int, default=8192)
     ap.add_argument("--image", type=int, default=384)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--thresholds", default="0.5",
+                    help="hit-decision thresholds to measure each trained model at")
+    ap.add_argument("--save", default=None, help="directory to keep the trained models in")
     ap.add_argument("--out", default=str(HERE / "results" / "ablation_accuracy.json"))
     args = ap.parse_args(argv)
     out_path = Path(args.out)
@@ -170,15 +204,19 @@ def main(argv=None):
         rng = np.random.default_rng(args.seed + 1000)
         poses, _ = ev.sample_poses(fam, args.poses, rng, voxels=model.voxels)
         rays = [ev.sample_rays(rest, fam, th, model.voxels, args.rays, rng) for th in poses]
-        m, lin = measure(model, rest, poses, rays, args.image, q)
-        m.update(train_s=train_s, model_bytes=int(model.nbytes))
-        results["rows"][name] = {"model": m, "linearized_alone": lin}
-        print(f"{name:>12}: normal {m['normal_deg']:.2f} (p95 {m['normal_deg_p95']:.1f}) deg, "
-              f"distance {m['distance_mae_voxels']:.3f} vox, hit {m['hit_accuracy']:.4f}, "
-              f"false miss {m['false_miss_rate']:.4f}, holes/M {m['isolated_holes_per_million']:.0f}"
-              f", albedo PSNR {m['albedo_psnr']:.1f}, {m['model_bytes'] / 1e3:.0f} KB, "
-              f"{m['query_rays_per_s'] / 1e3:.0f} k rays/s, train {train_s:.0f} s | linearized: "
-              f"normal {lin['normal_deg']:.2f}, hit {lin['hit_accuracy']:.4f}", flush=True)
+        refs, cam, img_ref = references(model, rest, poses, rays, args.image, q)
+        if args.save:
+            Path(args.save).mkdir(parents=True, exist_ok=True)
+            model.save(Path(args.save) / f"{name}.nif")
+        base_cfg = model.config
+        for thr in [float(x) for x in args.thresholds.split(",") if x.strip()]:
+            model.config = dataclasses.replace(base_cfg, hit_threshold=thr)
+            m, lin = measure(model, poses, rays, refs, cam, img_ref)
+            m.update(train_s=train_s, model_bytes=int(model.nbytes), hit_threshold=thr)
+            key = name if thr == 0.5 else f"{name}@{thr:g}"
+            results["rows"][key] = {"model": m, "linearized_alone": lin}
+            report(key, m, lin)
+        model.config = base_cfg
         write_json(results, out_path)
     cols = ("normal_deg", "normal_deg_p95", "distance_mae_voxels", "hit_accuracy",
             "false_miss_rate", "isolated_holes_per_million", "albedo_psnr", "model_bytes",
