@@ -28,7 +28,10 @@ Rows (``--rows``):
 * ``cosine+K2``, ``cosine+grazing``: combinations;
 * ``L4T15``: 4 hash levels (N0 64, scale 2) with 2^15 entries each (the same table bytes as
   the default 2 levels x 2^16), for the texture detail of the default scene;
-* ``lr2x``: twice the learning rate (with ``cosine``: ``cosine+lr2x``).
+* ``lr2x``: twice the learning rate (with ``cosine``: ``cosine+lr2x``);
+* ``tangent``, ``tangent50``: 30 % / 50 % of the outside-in training rays made grazing
+  (``DatasetConfig.grazing_fraction``: through a surface point within 10° of its tangent
+  plane), after ``bench/diagnose_accuracy.py`` found most false misses on such rays.
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -62,7 +65,8 @@ from nif_cl.training.dataset import DatasetConfig  # noqa: E402
 from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 ROWS = ("baseline", "cosine", "K2", "grazing", "cosine+K2")
-EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x")
+EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
+              "cosine+tangent", "cosine+tangent50")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -81,6 +85,8 @@ def row_configs(name, resolution, steps):
             cfg = dataclasses.replace(cfg, segments_per_query=2)
         elif part == "grazing":
             ds = dataclasses.replace(ds, outside_fraction=0.45, secondary_fraction=0.35)
+        elif part in ("tangent", "tangent50"):
+            ds = dataclasses.replace(ds, grazing_fraction=0.3 if part == "tangent" else 0.5)
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
@@ -126,6 +132,7 @@ KEYS = ("normal_deg", "distance_mae_voxels", "hit_accuracy", "false_miss_rate",
 def measure(model, poses, rays, refs, cam, img_ref):
     R = model.resolution
     rows, ang_pred, ang_lin, t_query = [], [], [], 0.0
+    model.trace(rays[0][0][:256], rays[0][1][:256], poses[0])    # warm-up: kernel builds
     for th, (o, d, _), (ex, lin) in zip(poses, rays, refs):
         t0 = time.perf_counter()
         pred = model.trace(o, d, th)

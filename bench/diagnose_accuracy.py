@@ -94,7 +94,7 @@ def main(argv=None):
     print(f"device: {runtime.device_name(q)}", flush=True)
     model = Model.load(args.model, queue=q)
     model.attach_mesh(data.load(args.scene))
-    rest, fam, R = model.mesh, model.deformation, model.resolution
+    rest, fam = model.mesh, model.deformation
     trav = Traverser(model.voxels, q, max_segments=256)
     gt = GroundTruth(model.voxels, rest, q)
     rng = np.random.default_rng(args.seed + 1000)

@@ -42,7 +42,6 @@ compare numbers from one run only.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 import sys

@@ -181,7 +181,10 @@ def test_committed_model_file_dicts_come_back_exactly():
                                                               "hit_threshold": 0.5}
     assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == hdr["field_config"]
     tc = hdr["training"]["train_config"]
-    assert TrainConfig.from_dict(tc).to_dict() == tc
+    # DatasetConfig.grazing_fraction / grazing_max_deg came later too: defaults filled in
+    later = {"grazing_fraction": 0.0, "grazing_max_deg": 10.0}
+    assert not set(later) & set(tc["dataset"])
+    assert TrainConfig.from_dict(tc).to_dict() == {**tc, "dataset": {**tc["dataset"], **later}}
     mc = ModelConfig.from_json(json.dumps(hdr["config"]))
     assert mc.field.encoding.log2_hashmap_size == 10 and mc.preset == "proposed"
 

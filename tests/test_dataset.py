@@ -191,3 +191,38 @@ def test_bad_input(scene):
         gen.generate(np.zeros((1, 1)), 10, "seed")
     with pytest.raises(ValueError, match="needs a model"):
         SampleGenerator(voxels=vox)
+
+
+def test_grazing_rays_pass_the_surface_near_tangentially():
+    """DatasetConfig.grazing_fraction: that fraction of the outside-in rays passes an exact
+    deformed surface point at an angle to its tangent plane within grazing_max_deg, heading
+    into the surface, from an origin at least half a bounds diagonal before it; with the
+    default 0 the rays are the same draws as before."""
+    from nif_cl.training.dataset import _surface_points, _triangle_sampler, sample_rays
+
+    mesh, _ = data.load("default").normalized(16)
+    fam = deform.Twist()
+    th = np.array([[0.6]])
+    lo, hi = mesh.vertices.min(0)[None], mesh.vertices.max(0)[None]
+    cfg0 = DatasetConfig()
+    cfg = DatasetConfig(grazing_fraction=0.5, grazing_max_deg=5.0)
+    counts, pid = (400, 0, 0), np.zeros(400, np.int64)
+    a = sample_rays(counts, pid, fam, th, (lo, hi), mesh, 16, np.random.default_rng(1), cfg0)
+    b = sample_rays(counts, pid, fam, th, (lo, hi), mesh, 16, np.random.default_rng(1), cfg)
+    np.testing.assert_array_equal(a[0][:200], b[0][:200])      # the first half: unchanged
+    o, d = b[0][200:], b[1][200:]
+    # replay the grazing draws: after the outside-in draws, the surface points come first
+    rng = np.random.default_rng(1)
+    sample_rays(counts, pid, fam, th, (lo, hi), mesh, 16, rng, cfg0)
+    x, nd = _surface_points(200, pid[:200], fam, th, mesh, rng, _triangle_sampler(mesh))
+    nd /= np.linalg.norm(nd, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    # each ray passes through its surface point: x - o parallel to d, at distance >= diag/2
+    v = x - o
+    s = (v * d).sum(1)
+    np.testing.assert_allclose(v - s[:, None] * d, 0.0, atol=1e-9)
+    assert (s >= 0.5 * np.linalg.norm(hi - lo) - 1e-9).all()
+    ang = np.degrees(np.arcsin(-(d * nd).sum(1)))
+    assert (ang >= -1e-9).all() and (ang <= 5.0 + 1e-9).all()      # into the surface, < 5°
+    with pytest.raises(ValueError, match="grazing_fraction must be a number in"):
+        DatasetConfig(grazing_fraction=1.5)

@@ -6,7 +6,6 @@ import pytest
 from nif_cl.rt.rays import check_interval, prepare_rays, validate_rays
 from nif_cl.rt.trace import TriangleTracer
 from nif_cl.rt.traverse import Traverser
-from nif_cl.geometry.voxelize import voxelize
 
 TRI = (np.array([[0.2, 0.2, 0.5], [0.8, 0.2, 0.5], [0.5, 0.8, 0.5]]), np.array([[0, 1, 2]]))
 

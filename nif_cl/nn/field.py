@@ -66,7 +66,6 @@ batch is one step (the loss is a batch mean, so it is not chunked).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 
 import numpy as np

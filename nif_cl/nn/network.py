@@ -61,7 +61,7 @@ import pyopencl.array as cla
 
 from .. import runtime
 from ..config import Config
-from .loss import (LOSS_OUT_SIZE, N_TARGET_COLUMNS, OUTPUT_COLUMNS, Loss, LossConfig, ParamBlock,
+from .loss import (LOSS_OUT_SIZE, N_TARGET_COLUMNS, OUTPUT_COLUMNS, Loss, ParamBlock,
                    n_output_columns)
 
 __all__ = ["NetworkConfig", "Network", "InferenceResult", "SUPPORTED_WIDTHS", "default_rows"]

@@ -244,7 +244,7 @@ class Traverser:
         self.cids = topo.cids
         self.rest_corners = topo.used_rest_corners
         self.face_neighbors = topo.face_neighbors
-        self.n_occupied = N = topo.n_occupied
+        self.n_occupied = topo.n_occupied
         self.n_corners = topo.n_corners
         q = self.queue
         if bvh_width not in (2, 4):
@@ -364,7 +364,7 @@ class Traverser:
                                       th[b], det[b].min(), self.n_occupied)
         q = self.queue
         t0 = time.perf_counter()
-        N, M = self.n_occupied, self.n_corners
+        N = self.n_occupied
         VC = np.ascontiguousarray(np.asarray(C32, dtype=np.float32)[:, self.cids])  # (B,N,8,3)
         self._d_corners = cla.to_device(q, VC.ravel())
         self._d_skip = cla.to_device(q, np.ascontiguousarray(inv, dtype=np.uint8).ravel())

@@ -76,7 +76,6 @@ Command line: ``python -m nif_cl.training.autosize --mesh bunny --deformation tw
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from dataclasses import dataclass, field as dc_field

@@ -22,6 +22,12 @@ mixed by :class:`DatasetConfig` (``outside_fraction``, ``secondary_fraction``,
   away; a renderer uses the same small offset (give it as ``tmin`` to ``Model.trace``).
 * **interior** (kind 2): origins uniform in the deformed bounds box, directions uniform on
   the sphere (shadow / ambient-occlusion style rays that start inside the object's box).
+* **grazing** (part of kind 0, ``grazing_fraction`` of the outside-in rays, default 0): rays
+  through an exact deformed surface point at an angle to its tangent plane uniform in
+  ``[0, grazing_max_deg]`` (default 10°), heading into the surface, from origins half to one
+  and a half bounds diagonals before it.  Where the model errs most (near silhouettes),
+  ordinary outside-in rays are rare: ``bench/diagnose_accuracy.py`` found rays within 10° of
+  the tangent plane 5–10× more often false misses than the rest.
 
 Windows, and "the proportion inference meets them": at inference (:meth:`Model.trace`) a
 ray's windows ``0, 1, 2, …`` are queried in order until one predicts a hit, or the segments
@@ -93,6 +99,8 @@ class DatasetConfig(Config):
     memory_budget_mb: bound on one generate call's memory, samples included (default 512).
     max_segments:     traversal slots per ray (rounded up to a multiple of K; default 32).
     sphere_scale:     outside-in origin sphere radius / half the bounds diagonal (1.2).
+    grazing_fraction: fraction of the outside-in rays made grazing (module docstring; 0).
+    grazing_max_deg:  the grazing rays' largest angle to the tangent plane (10).
     secondary_tmin_voxels: tmin of secondary rays in voxels (0.05).
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag).
@@ -108,6 +116,8 @@ class DatasetConfig(Config):
     max_segments: int = 32
     sphere_scale: float = 1.2
     secondary_tmin_voxels: float = 0.05
+    grazing_fraction: float = 0.0
+    grazing_max_deg: float = 10.0
 
     def __post_init__(self):
         fr = (self.outside_fraction, self.secondary_fraction, self.interior_fraction)
@@ -132,6 +142,11 @@ class DatasetConfig(Config):
         if self.sphere_scale < 1.0:
             raise ValueError(f"DatasetConfig.sphere_scale must be >= 1 (origins outside the "
                              f"bounds), got {self.sphere_scale}")
+        for name, hi in (("grazing_fraction", 1.0), ("grazing_max_deg", 90.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= hi:
+                raise ValueError(f"DatasetConfig.{name} must be a number in [0, {hi:g}], got "
+                                 f"{v!r}")
         if self.secondary_tmin_voxels < 0:
             raise ValueError(f"DatasetConfig.secondary_tmin_voxels must be >= 0, got "
                              f"{self.secondary_tmin_voxels}")
@@ -246,6 +261,26 @@ def _triangle_sampler(mesh):
     return P, cdf, unit_n
 
 
+def _surface_points(n, pose_ids, deformation, th, mesh, rng, tri_sampler=None):
+    """``n`` exact deformed surface points (area-uniform on the rest mesh) of the poses
+    ``pose_ids``, with their deformed (not normalized) normals ``J^{-T} n_rest``."""
+    P, cdf, fn = tri_sampler if tri_sampler is not None else _triangle_sampler(mesh)
+    f = np.minimum(np.searchsorted(cdf, rng.uniform(size=n), side="right"), cdf.size - 1)
+    u = rng.uniform(size=(n, 2))
+    su = np.sqrt(u[:, 0])
+    b = np.stack([1 - su, su * (1 - u[:, 1]), su * u[:, 1]], axis=1)
+    pr = np.einsum("nc,ncj->nj", b, P[f])
+    nr = fn[f]
+    x = np.empty((n, 3))
+    nd = np.empty((n, 3))
+    for bidx in np.unique(pose_ids):
+        m = pose_ids == bidx
+        x[m] = deformation.forward(pr[m], th[bidx])
+        J = np.asarray(deformation.jacobian(pr[m], th[bidx]))
+        nd[m] = np.linalg.solve(np.swapaxes(J, -1, -2), nr[m][..., None])[..., 0]
+    return x, nd
+
+
 def sample_rays(kind_counts, pose_ids, deformation, thetas, bounds, mesh, resolution,
                 rng, config: DatasetConfig, tri_sampler=None):
     """Rays of the three kinds (module docstring).  ``kind_counts`` = (outside, secondary,
@@ -270,25 +305,24 @@ def sample_rays(kind_counts, pose_ids, deformation, thetas, bounds, mesh, resolu
         o[:n_out] = c + rad * _unit_sphere(n_out, rng)
         target = lo[p] + rng.uniform(size=(n_out, 3)) * (hi[p] - lo[p])
         d[:n_out] = target - o[:n_out]
+        n_gr = int(round(n_out * config.grazing_fraction))
+        if n_gr:
+            # grazing: the last n_gr outside-in rays pass a surface point near tangentially
+            gs = slice(n_out - n_gr, n_out)
+            pg = pose_ids[gs]
+            x, nd = _surface_points(n_gr, pg, deformation, th, mesh, rng, tri_sampler)
+            nd /= np.maximum(np.linalg.norm(nd, axis=1, keepdims=True), 1e-300)
+            tan = np.cross(nd, _unit_sphere(n_gr, rng))
+            tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-300)
+            a = np.radians(rng.uniform(0.0, config.grazing_max_deg, n_gr))[:, None]
+            dg = np.cos(a) * tan - np.sin(a) * nd
+            diag = np.linalg.norm(hi[pg] - lo[pg], axis=1, keepdims=True)
+            o[gs] = x - rng.uniform(0.5, 1.5, (n_gr, 1)) * diag * dg
+            d[gs] = dg
     # secondary: exact surface points, outward hemisphere
     if n_sec:
         sl = slice(n_out, n_out + n_sec)
-        P, cdf, fn = tri_sampler if tri_sampler is not None else _triangle_sampler(mesh)
-        f = np.minimum(np.searchsorted(cdf, rng.uniform(size=n_sec), side="right"),
-                       cdf.size - 1)
-        u = rng.uniform(size=(n_sec, 2))
-        su = np.sqrt(u[:, 0])
-        b = np.stack([1 - su, su * (1 - u[:, 1]), su * u[:, 1]], axis=1)
-        pr = np.einsum("nc,ncj->nj", b, P[f])
-        nr = fn[f]
-        p = pose_ids[sl]
-        x = np.empty((n_sec, 3))
-        nd = np.empty((n_sec, 3))
-        for bidx in np.unique(p):
-            m = p == bidx
-            x[m] = deformation.forward(pr[m], th[bidx])
-            J = np.asarray(deformation.jacobian(pr[m], th[bidx]))
-            nd[m] = np.linalg.solve(np.swapaxes(J, -1, -2), nr[m][..., None])[..., 0]
+        x, nd = _surface_points(n_sec, pose_ids[sl], deformation, th, mesh, rng, tri_sampler)
         w = _unit_sphere(n_sec, rng)
         s = np.sign(np.einsum("nj,nj->n", w, nd))
         d[sl] = w * np.where(s == 0, 1.0, s)[:, None]
