@@ -34,7 +34,7 @@
 #include "bvh_traverse.h"
 
 /* selects, not fabs/fmin/fmax (NIF_ABS, NIF_MIN3, NIF_MAX3 of cl/common.h): PoCL 3.0 does
- * not inline those builtins (5x slower traversal measured with fabs).  Exact for finite
+ * not inline those builtins (README, "Measurements behind design choices").  Exact for finite
  * values; NaN boxes are rejected before. */
 #define LB_BOX_OK(lo, hi) ((lo.x <= hi.x) && (lo.y <= hi.y) && (lo.z <= hi.z) \
     && (NIF_ABS(lo.x) <= 1e30f) && (NIF_ABS(lo.y) <= 1e30f) && (NIF_ABS(lo.z) <= 1e30f) \

@@ -91,8 +91,8 @@
  *   assigns to the neighbouring triangle could cull that triangle's box and slip through a
  *   closed mesh (Woop, Benthin, Wald 2013: traversal must be conservative too).  The
  *   enlargement only adds box visits, never changes a primitive's answer.  (This per-ray
- *   form together with testing leaf children in place measured 1.4x faster on PoCL than
- *   a per-box bound, max |corner - origin| of each box, computed in every box test.)
+ *   form together with testing leaf children in place is faster on PoCL than a per-box
+ *   bound, max |corner - origin| of each box, computed in every box test.)
  * - A box is entered when [t_near, t_far] overlaps the searched interval (closed test on the
  *   enlarged box: conservative).  Children are visited nearest entry first; a popped entry
  *   is skipped only when its entry t is strictly beyond the best hit so far.
@@ -120,7 +120,7 @@
 #endif
 
 /* Plain selects instead of the fabs/fmin/fmax/copysign builtins: PoCL 3.0 does not inline
- * those (measured: fabs() in the box test made traversal 5x slower).  NIF_ABS, NIF_MIN,
+ * those (README, "Measurements behind design choices").  NIF_ABS, NIF_MIN,
  * NIF_MAX: cl/common.h.  Arguments are evaluated more than once: pass plain values. */
 
 /* Finite, sign-preserving inverse of a direction (see "Robust box test" above). */

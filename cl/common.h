@@ -3,9 +3,9 @@
  *
  * Every macro here is defined once for all kernel files (each behind #ifndef, so a -D
  * define can override it).  They are plain selects, comparisons and scalar accesses, not
- * the fabs/fmin/fmax/clamp/vload3/vstore3 builtins: PoCL 3.0 does not inline those (fabs()
- * in the BVH box test made traversal 5x slower).  Exact for finite values; arguments are
- * evaluated more than once: pass plain values. */
+ * the fabs/fmin/fmax/clamp/vload3/vstore3 builtins: PoCL 3.0 does not inline those
+ * (README, "Measurements behind design choices").  Exact for finite values; arguments
+ * are evaluated more than once: pass plain values. */
 #ifndef NIF_CL_COMMON_H
 #define NIF_CL_COMMON_H
 

@@ -19,13 +19,13 @@
  * like (every row 64-byte aligned, the output layer as (W, N_OUT_PAD) with zero columns,
  * zero biases without MLP_HAS_BIAS, and for training the transposed copies used by the
  * backward pass).  The hot loops load float16 through aligned pointers: this PoCL (3.0)
- * does not inline vload16/vstore16/select/fma, which made them 4-10x slower.
+ * does not inline vload16/vstore16/select/fma (README, "Measurements behind design choices").
  *
  * Every work-item of mlp_infer computes MLP_ROWS samples with float16 accumulators (one
  * float16 per 16 outputs; each weight load feeds MLP_ROWS FMAs).  The training kernel keeps
  * a tile of MLP_TILE samples in local memory and runs four phases per tile: A forward
  * (MLP_TROWS samples per work-item), B the loss, 16 samples at a time on float16 lanes
- * (PoCL's vector exp/log are ~10x cheaper per element than the scalar ones), C backward
+ * (PoCL's vector exp/log are far cheaper per element than the scalar ones), C backward
  * (per work-item), D weight gradients (a work-item owns MLP_GR whole rows of a matrix at a
  * time), accumulated per work-group in its own slice of `partial`; mlp_reduce sums the
  * slices in a fixed order (deterministic, no float atomics).  Helpers that hold float16

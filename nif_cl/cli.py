@@ -363,6 +363,8 @@ def _cmd_train(args) -> int:
         tkw["validate_every"] = args.validate_every
     if args.checkpoint is not None and "checkpoint" in tfields:
         tkw["checkpoint"] = args.checkpoint
+    if getattr(args, "lr_schedule", "preset") == "cosine":
+        tkw["lr_schedule"] = "cosine"
     tcfg = TrainConfig(**{k: v for k, v in tkw.items() if k in tfields})
     t0 = time.perf_counter()
     report = train(model, tcfg)
@@ -561,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--validate-every", type=_nonneg_int, default=None,
                    help="held-out validation every N steps and at the end (0: never)")
     t.add_argument("--checkpoint", default=None, help="checkpoint file (written atomically)")
+    t.add_argument("--lr-schedule", choices=("preset", "cosine"), default="preset",
+                   help="learning-rate schedule: the preset's (constant) or a cosine decay "
+                        "that ends with this run (TrainConfig.lr_schedule)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--out", required=True, help="model file to write (e.g. model.nif)")
     t.add_argument("--target-normal-deg", type=float, default=None,

@@ -161,3 +161,31 @@ def test_bad_config_and_missing_mesh(mesh, tmp_path):
     m.save(p)
     with pytest.raises(ValueError, match="needs the mesh"):
         train(Model.load(p), small(steps=1))
+
+
+def test_cosine_lr_schedule_ends_with_the_run(mesh):
+    """TrainConfig.lr_schedule="cosine": the optimizer decays by a cosine that ends with this
+    run (total_steps = steps taken before + this run's steps), checked against the float64
+    schedule twin; a second run decays over both; an unknown schedule is refused."""
+    from nif_cl.reference.adam import lr_schedule
+
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R), seed=0)
+    base = m.field.config.optimizer
+    cfg = small(steps=12, batch_size=512, validate_every=0, lr_schedule="cosine",
+                dataset=DatasetConfig(rays_per_chunk=4096, poses_per_chunk=2, refresh_every=0))
+    train(m, cfg)
+    opt = m.field.config.optimizer
+    assert opt.schedule == "cosine" and opt.total_steps == 12
+    assert m.field.step == 12
+    # the step after the run: the schedule has reached its end (min_lr_factor * lr)
+    want = lr_schedule(12, base.learning_rate, "cosine", base.decay_rate, base.decay_interval,
+                       base.decay_start, base.warmup_steps, 12, base.min_lr_factor)
+    assert m.field.learning_rate == pytest.approx(want, rel=1e-12)
+    assert m.field.learning_rate == pytest.approx(base.min_lr_factor * base.learning_rate,
+                                                  abs=1e-12)
+    assert m.field.optimizer.lr_at(6) == pytest.approx(0.5 * base.learning_rate * (
+        1 + base.min_lr_factor), rel=1e-9)                  # half way: the mean of the ends
+    train(m, cfg)
+    assert m.field.config.optimizer.total_steps == 24
+    with pytest.raises(ValueError, match="lr_schedule must be None or 'cosine'"):
+        TrainConfig(lr_schedule="linear")

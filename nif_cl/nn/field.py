@@ -280,6 +280,16 @@ class NeuralField:
         """The learning rate the next step will use (schedule included)."""
         return self.optimizer.current_lr
 
+    def set_optimizer(self, opt) -> None:
+        """Replace the :class:`~nif_cl.nn.optim.OptimizerConfig` (learning rate and schedule)
+        from the next step on; the Adam moments and step counter stay."""
+        from .optim import OptimizerConfig
+
+        if not isinstance(opt, OptimizerConfig):
+            raise TypeError(f"expected an OptimizerConfig, got {type(opt).__name__}")
+        self.config = dataclasses.replace(self.config, optimizer=opt)
+        self.optimizer.config = opt
+
     def set_learning_rate(self, lr: float) -> None:
         """Replace the base learning rate from the next step on (schedule still applied)."""
         opt = dataclasses.replace(self.config.optimizer, learning_rate=lr)  # validates

@@ -16,7 +16,13 @@ checkpoints and a divergence guard (issue 5 "Trainer").
   (the field's kernels are deterministic on CPU devices: ``NeuralField.deterministic``).
 * **Learning rate**: the field's :class:`~nif_cl.nn.optim.OptimizerConfig` schedule (set
   ``model.config.field.optimizer``); ``TrainConfig.learning_rate`` (optional) replaces its
-  base rate for this run.
+  base rate for this run.  ``TrainConfig.lr_schedule="cosine"`` sets a cosine decay that
+  ends with this run: the optimizer's schedule becomes ``"cosine"`` with ``total_steps`` =
+  the steps taken before plus this run's ``steps`` (the schedule counts every step the
+  field ever took), keeping its warm-up and ``min_lr_factor`` (the model file's training
+  record keeps the TrainConfig, as for ``learning_rate``).  On the default scene at the quickstart budget it
+  took the held-out normal error from 7.4° to 5.6° and the distance error from 0.17 to
+  0.13 voxels (``bench/ablation_accuracy.py``, rows ``baseline`` and ``cosine``).
 * **Validation** every ``validate_every`` steps and at the end, on ``n_val_poses`` held-out
   poses with ``val_rays`` rays each (the dataset's ray mix), fixed for the run:
   :func:`nif_cl.evaluation.metrics.compare` of ``model.trace`` against the linearized ground truth of
@@ -111,6 +117,7 @@ class TrainConfig(Config):
     progress: bool = True
     dataset: DatasetConfig = dc_field(default_factory=DatasetConfig)
     learning_rate: float | None = None
+    lr_schedule: str | None = None
     snapshot_every: int = 50
     divergence_lr_factor: float = 0.5
     max_recoveries: int = 8
@@ -145,6 +152,9 @@ class TrainConfig(Config):
                 raise ValueError(f"TrainConfig.loss_limit must be a finite number > 0 or None, "
                                  f"got {self.loss_limit!r}")
             object.__setattr__(self, "loss_limit", float(self.loss_limit))
+        if self.lr_schedule not in (None, "cosine"):
+            raise ValueError(f"TrainConfig.lr_schedule must be None or 'cosine', got "
+                             f"{self.lr_schedule!r}")
         if self.learning_rate is not None:
             if not (_real(self.learning_rate) and math.isfinite(self.learning_rate)
                     and self.learning_rate > 0):
@@ -301,6 +311,11 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
     report = TrainReport(device=runtime.device_name(q))
     if cfg.learning_rate is not None:
         field.set_learning_rate(float(cfg.learning_rate))
+    if cfg.lr_schedule == "cosine" and cfg.steps > 0:
+        opt = field.config.optimizer
+        total = int(field.step) + int(cfg.steps)
+        field.set_optimizer(dataclasses.replace(
+            opt, schedule="cosine", total_steps=max(total, int(opt.warmup_steps) + 1)))
     rng = np.random.default_rng(int(cfg.seed))
     gen = SampleGenerator(model, cfg.dataset)
     fam = model.deformation
