@@ -95,6 +95,7 @@ def main(argv=None) -> int:
     from nif_cl.evaluation.camera import Camera
     from nif_cl.cli import make_deformation, metrics_table
     from nif_cl.model.model import Model, preset
+    from nif_cl.training.dataset import DatasetConfig
     from nif_cl.training.trainer import TrainConfig, train
 
     t_all = time.perf_counter()
@@ -112,8 +113,15 @@ def main(argv=None) -> int:
           + f"; model {model.nbytes / 1024:.1f} KiB ({t_build:.1f} s)")
 
     t0 = time.perf_counter()
+    # full run: a cosine learning-rate decay over the run and more secondary
+    # (surface-leaving) rays, the best row of bench/ablation_accuracy.py at this budget
+    # (normal error 7.4 -> 5.3 deg, distance 0.17 -> 0.13 voxels, hit accuracy 0.993 ->
+    # 0.995 against the exact mesh); --quick's 100 steps are too few for either (the
+    # network has not yet learned to say "hit"), so it keeps the defaults
+    tkw = {} if args.quick else dict(lr_schedule="cosine", dataset=DatasetConfig(
+        outside_fraction=0.45, secondary_fraction=0.35, interior_fraction=0.2))
     report = train(model, TrainConfig(steps=int(cfg["steps"]), batch_size=int(cfg["batch_size"]),
-                                      seed=args.seed, progress=not args.quick))
+                                      seed=args.seed, progress=not args.quick, **tkw))
     t_train = time.perf_counter() - t0
     sps = getattr(report, "samples_per_s", float("nan"))
     print(f"trained {cfg['steps']} steps x {cfg['batch_size']} in {t_train:.1f} s "
