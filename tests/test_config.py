@@ -184,7 +184,9 @@ def test_committed_model_file_dicts_come_back_exactly():
     # DatasetConfig.grazing_fraction / grazing_max_deg came later too: defaults filled in
     later = {"grazing_fraction": 0.0, "grazing_max_deg": 10.0}
     assert not set(later) & set(tc["dataset"])
-    assert TrainConfig.from_dict(tc).to_dict() == {**tc, "dataset": {**tc["dataset"], **later}}
+    assert "lr_schedule" not in tc           # TrainConfig.lr_schedule came later as well
+    assert TrainConfig.from_dict(tc).to_dict() == {**tc, "lr_schedule": None,
+                                                   "dataset": {**tc["dataset"], **later}}
     mc = ModelConfig.from_json(json.dumps(hdr["config"]))
     assert mc.field.encoding.log2_hashmap_size == 10 and mc.preset == "proposed"
 

@@ -317,7 +317,7 @@ def sample_rays(kind_counts, pose_ids, deformation, thetas, bounds, mesh, resolu
             a = np.radians(rng.uniform(0.0, config.grazing_max_deg, n_gr))[:, None]
             dg = np.cos(a) * tan - np.sin(a) * nd
             diag = np.linalg.norm(hi[pg] - lo[pg], axis=1, keepdims=True)
-            o[gs] = x - rng.uniform(0.5, 1.5, (n_gr, 1)) * diag * dg
+            o[gs] = x - rng.uniform(0.5, 1.5, size=(n_gr, 1)) * diag * dg
             d[gs] = dg
     # secondary: exact surface points, outward hemisphere
     if n_sec:
