@@ -52,19 +52,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..rt.rays import validate_rays
+
 __all__ = ["ray_triangles", "ray_hexahedron", "brute_force_segments",
            "brute_force_segments_many", "Segments", "normalize_directions"]
 
 
 def normalize_directions(d):
-    """Unit directions ``(n,3)``; zero or non-finite rows raise :class:`ValueError`."""
+    """Unit directions ``(n,3)``; zero or non-finite rows raise :class:`ValueError` (the
+    package's one ray check, :func:`nif_cl.rt.rays.validate_rays`)."""
     d = np.asarray(d, dtype=np.float64)
     d2 = d.reshape(-1, 3)
+    _, _, ss, _ = validate_rays(np.zeros_like(d2), d2)
+    if ss is None:                    # lengths that over- or underflow: scale first
+        d2 = d2 / np.abs(d2).max(axis=1)[:, None]
     nrm = np.linalg.norm(d2, axis=1)
-    bad = ~(np.isfinite(nrm) & (nrm > 0))
-    if bad.any():
-        raise ValueError(f"{int(bad.sum())} ray directions are zero or non-finite (first "
-                         f"index {int(np.flatnonzero(bad)[0])})")
     return (d2 / nrm[:, None]).reshape(d.shape)
 
 
