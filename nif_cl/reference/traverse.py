@@ -69,6 +69,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..rt.rays import check_interval, validate_rays
+
 from ..geometry.grid import FACE_QUADS
 
 __all__ = ["EPS_REL", "NEWTON_ITERS", "STATUS_OVERFLOW", "STATUS_GUARD", "STATUS_NO_EXIT",
@@ -218,36 +220,17 @@ def newton_rest(C8, p, occ, R, iters=NEWTON_ITERS):
 # --------------------------------------------------------------------------- inputs
 
 def check_rays(origins, directions, tmin=0.0, tmax=np.inf):
-    """Validated float64 ``(o, d_unit, tmin, tmax)``; bad input raises ``ValueError``
-    naming how many rays and the first index."""
-    o = np.asarray(origins, dtype=np.float64)
-    d = np.asarray(directions, dtype=np.float64)
-    if o.ndim != 2 or o.shape[1] != 3:
-        raise ValueError(f"origins must have shape (n, 3), got {o.shape}")
-    if d.shape != o.shape:
-        raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
+    """Validated float64 ``(o, d_unit, tmin, tmax)``: the package's one ray check and
+    interval rule (:func:`nif_cl.rt.rays.validate_rays`, :func:`~nif_cl.rt.rays.check_interval`;
+    bad input raises ``ValueError`` naming how many rays and the first index)."""
+    o, d, ss, _ = validate_rays(origins, directions)
     n = o.shape[0]
-    bad = ~np.isfinite(o).all(axis=1)
-    if bad.any():
-        raise ValueError(f"{int(bad.sum())} ray origins are NaN or infinite (first index "
-                         f"{int(np.flatnonzero(bad)[0])})")
-    with np.errstate(over="ignore", invalid="ignore"):
-        nrm = np.linalg.norm(d, axis=1)
-    bad = ~(np.isfinite(d).all(axis=1) & np.isfinite(nrm) & (nrm > 0))
-    if bad.any():
-        raise ValueError(f"{int(bad.sum())} ray directions are zero, NaN or infinite (first "
-                         f"index {int(np.flatnonzero(bad)[0])})")
-    d = d / nrm[:, None]
-    t0 = np.broadcast_to(np.asarray(tmin, dtype=np.float64), (n,)).copy()
-    t1 = np.broadcast_to(np.asarray(tmax, dtype=np.float64), (n,)).copy()
-    bad = ~np.isfinite(t0)
-    if bad.any():
-        raise ValueError(f"{int(bad.sum())} rays have a NaN or infinite tmin (first index "
-                         f"{int(np.flatnonzero(bad)[0])})")
-    bad = ~(t1 >= t0)
-    if bad.any():
-        raise ValueError(f"{int(bad.sum())} rays have tmax < tmin or a NaN tmax (first index "
-                         f"{int(np.flatnonzero(bad)[0])})")
+    t0, t1 = check_interval(tmin, tmax, n)
+    if ss is None:                    # lengths that over- or underflow: scale first
+        d = d / np.abs(d).max(axis=1)[:, None]
+    d = d / np.linalg.norm(d, axis=1)[:, None]
+    t0 = np.broadcast_to(t0, (n,)).copy()
+    t1 = np.broadcast_to(t1, (n,)).copy()
     return o, d, t0, t1
 
 
