@@ -69,6 +69,11 @@ def parse_args(argv=None):
     p.add_argument("--rays", type=int, default=None, help="rays per held-out pose")
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--recipe", choices=("v1", "v2"), default="v2",
+                   help="training recipe for every preset: v2 (default) a cosine learning-rate "
+                        "decay over the run and 35 %% secondary rays (bench/ablation_accuracy.py); "
+                        "v1 the earlier constant rate and default ray mix (regenerates the "
+                        "earlier table)")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -90,7 +95,7 @@ def parse_args(argv=None):
     bad = sorted(set(cfg["presets"]) - set(PRESETS))
     if bad:
         p.error(f"unknown preset(s) {bad}; presets: {', '.join(PRESETS)}")
-    cfg.update(seed=a.seed, cache=not a.no_cache, quick=a.quick)
+    cfg.update(seed=a.seed, cache=not a.no_cache, quick=a.quick, recipe=a.recipe)
     default_out = RESULTS / ("tmp/table_deformed_quick.json" if a.quick else
                              "table_deformed.json")
     cfg["out"] = Path(a.out) if a.out else default_out
@@ -119,6 +124,14 @@ def main(argv=None) -> int:
     R = int(cfg["resolution"])
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
+    if cfg["recipe"] == "v2":
+        from nif_cl.training.dataset import DatasetConfig
+        from common import dataset_config
+
+        base = dataset_config()
+        settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
+            **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
+            "interior_fraction": 0.2}))
     tdir = cfg["out"].parent / "triptychs"
     rows, entries, images_written = [], [], []
     for fam_name, scene in cfg["cases"]:
@@ -183,8 +196,9 @@ def main(argv=None) -> int:
           f"{head['device']})")
     print(table)
     png = chart(rows, cfg["cases"], cfg["presets"], cfg["out"].with_suffix(".png"))
+    js = {k: (v.to_dict() if hasattr(v, "to_dict") else v) for k, v in settings.items()}
     result = {"benchmark": "table_deformed", **head, "settings": {
-                  **settings, "cases": [f"{f}:{s}" for f, s in cfg["cases"]],
+                  **js, "recipe": cfg["recipe"], "cases": [f"{f}:{s}" for f, s in cfg["cases"]],
                   "poses": int(cfg["poses"]), "rays": int(cfg["rays"]),
                   "presets": cfg["presets"], "ray_mix": list(ev.DEFAULT_RAY_MIX),
                   "paper_config": {"R": R, "L": 2, "N0": 64, "Fdim": 3,
