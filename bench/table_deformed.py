@@ -69,11 +69,12 @@ def parse_args(argv=None):
     p.add_argument("--rays", type=int, default=None, help="rays per held-out pose")
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--recipe", choices=("v1", "v2"), default="v2",
-                   help="training recipe for every preset: v2 (default) a cosine learning-rate "
-                        "decay over the run and 35 %% secondary rays (bench/ablation_accuracy.py); "
-                        "v1 the earlier constant rate and default ray mix (regenerates the "
-                        "earlier table)")
+    p.add_argument("--recipe", choices=("v1", "v2"), default="v1",
+                   help="training recipe for every preset: v1 (default) the constant rate and "
+                        "default ray mix of the earlier tables; v2 a cosine learning-rate decay "
+                        "over the run and 35 %% secondary rays (the quickstart's, from "
+                        "bench/ablation_accuracy.py; measured: not better here at 1000 steps, "
+                        "bench/results/table_deformed_v2.json)")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
