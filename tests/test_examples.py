@@ -35,3 +35,24 @@ def test_example_runs_quick(script, tmp_path):
                                   f"stdout:\n{proc.stdout[-3000:]}\nstderr:\n{proc.stderr[-3000:]}")
     assert out.is_file() and out.stat().st_size > 0, (
         f"{script.name} did not write {out}; stdout:\n{proc.stdout[-2000:]}")
+
+
+def test_readme_api_tour_runs(tmp_path):
+    """The README's API tour, as written (only the training shortened to 20 steps and the
+    model file put in a temporary directory), runs without error and without importing an
+    old module path (nif_cl._compat's DeprecationWarning, shown with -W always)."""
+    text = (ROOT / "README.md").read_text()
+    tour = text[text.index("## API tour"):]
+    code = tour[tour.index("```python") + len("```python"):]
+    code = code[:code.index("```")]
+    assert "steps=2000" in code and '"bunny.nif"' in code
+    code = code.replace("steps=2000", "steps=20").replace('"bunny.nif"',
+                                                          repr(str(tmp_path / "bunny.nif")))
+    env = dict(os.environ)
+    rest = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + rest)
+    proc = subprocess.run([sys.executable, "-W", "always::DeprecationWarning", "-c", code],
+                          cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=TIMEOUT_S)
+    assert proc.returncode == 0, f"stdout:\n{proc.stdout[-2000:]}\nstderr:\n{proc.stderr[-3000:]}"
+    assert "moved to nif_cl." not in proc.stderr, proc.stderr[-2000:]
