@@ -31,7 +31,9 @@ Rows (``--rows``):
 * ``lr2x``: twice the learning rate (with ``cosine``: ``cosine+lr2x``);
 * ``tangent``, ``tangent50``: 30 % / 50 % of the outside-in training rays made grazing
   (``DatasetConfig.grazing_fraction``: through a surface point within 10° of its tangent
-  plane), after ``bench/diagnose_accuracy.py`` found most false misses on such rays.
+  plane), after ``bench/diagnose_accuracy.py`` found most false misses on such rays;
+* ``inside``: half the interior training rays start just inside the surface
+  (``DatasetConfig.inside_fraction``; interior rays are ~4x more often false misses).
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -66,7 +68,7 @@ from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 ROWS = ("baseline", "cosine", "K2", "grazing", "cosine+K2")
 EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
-              "cosine+tangent", "cosine+tangent50")
+              "cosine+tangent", "cosine+tangent50", "cosine+grazing+inside")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -87,6 +89,8 @@ def row_configs(name, resolution, steps):
             ds = dataclasses.replace(ds, outside_fraction=0.45, secondary_fraction=0.35)
         elif part in ("tangent", "tangent50"):
             ds = dataclasses.replace(ds, grazing_fraction=0.3 if part == "tangent" else 0.5)
+        elif part == "inside":
+            ds = dataclasses.replace(ds, inside_fraction=0.5)
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

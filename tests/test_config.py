@@ -181,8 +181,9 @@ def test_committed_model_file_dicts_come_back_exactly():
                                                               "hit_threshold": 0.5}
     assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == hdr["field_config"]
     tc = hdr["training"]["train_config"]
-    # DatasetConfig.grazing_fraction / grazing_max_deg came later too: defaults filled in
-    later = {"grazing_fraction": 0.0, "grazing_max_deg": 10.0}
+    # DatasetConfig.grazing_* / inside_* came later too: defaults filled in
+    later = {"grazing_fraction": 0.0, "grazing_max_deg": 10.0, "inside_fraction": 0.0,
+             "inside_depth_voxels": 2.0}
     assert not set(later) & set(tc["dataset"])
     assert "lr_schedule" not in tc           # TrainConfig.lr_schedule came later as well
     assert TrainConfig.from_dict(tc).to_dict() == {**tc, "lr_schedule": None,

@@ -226,3 +226,33 @@ def test_grazing_rays_pass_the_surface_near_tangentially():
     assert (ang >= -1e-9).all() and (ang <= 5.0 + 1e-9).all()      # into the surface, < 5°
     with pytest.raises(ValueError, match="grazing_fraction must be a number in"):
         DatasetConfig(grazing_fraction=1.5)
+
+
+def test_inside_rays_start_just_below_the_surface():
+    """DatasetConfig.inside_fraction: that fraction of the interior rays starts at an exact
+    deformed surface point moved inward along its normal by at most inside_depth_voxels; the
+    other rays are the same draws as with the default 0."""
+    from nif_cl.training.dataset import _surface_points, _triangle_sampler, sample_rays
+
+    R = 16
+    mesh, _ = data.load("default").normalized(R)
+    fam = deform.Twist()
+    th = np.array([[0.6]])
+    lo, hi = mesh.vertices.min(0)[None], mesh.vertices.max(0)[None]
+    cfg0 = DatasetConfig()
+    cfg = DatasetConfig(inside_fraction=0.5, inside_depth_voxels=1.5)
+    counts, pid = (0, 0, 300), np.zeros(300, np.int64)
+    a = sample_rays(counts, pid, fam, th, (lo, hi), mesh, R, np.random.default_rng(2), cfg0)
+    b = sample_rays(counts, pid, fam, th, (lo, hi), mesh, R, np.random.default_rng(2), cfg)
+    np.testing.assert_array_equal(a[0][:150], b[0][:150])
+    rng = np.random.default_rng(2)
+    sample_rays(counts, pid, fam, th, (lo, hi), mesh, R, rng, cfg0)
+    x, nd = _surface_points(150, pid[:150], fam, th, mesh, rng, _triangle_sampler(mesh))
+    nd /= np.linalg.norm(nd, axis=1, keepdims=True)
+    v = x - b[0][150:]                       # from the origin up to its surface point
+    depth = (v * nd).sum(1)
+    np.testing.assert_allclose(v - depth[:, None] * nd, 0.0, atol=1e-12)   # along the normal
+    assert (depth >= 0).all() and (depth <= 1.5 / R + 1e-12).all()
+    np.testing.assert_allclose(np.linalg.norm(b[1], axis=1), 1.0, atol=1e-12)
+    with pytest.raises(ValueError, match="inside_fraction must be a number in"):
+        DatasetConfig(inside_fraction=-0.1)

@@ -22,6 +22,10 @@ mixed by :class:`DatasetConfig` (``outside_fraction``, ``secondary_fraction``,
   away; a renderer uses the same small offset (give it as ``tmin`` to ``Model.trace``).
 * **interior** (kind 2): origins uniform in the deformed bounds box, directions uniform on
   the sphere (shadow / ambient-occlusion style rays that start inside the object's box).
+* **just inside** (part of kind 2, ``inside_fraction`` of the interior rays, default 0): rays
+  from an exact deformed surface point moved inward along its normal by a depth uniform in
+  ``[0, inside_depth_voxels]`` voxels (default 2), directions uniform on the sphere: rays that
+  start inside the solid, which box-uniform interior origins rarely do on thin objects.
 * **grazing** (part of kind 0, ``grazing_fraction`` of the outside-in rays, default 0): rays
   through an exact deformed surface point at an angle to its tangent plane uniform in
   ``[0, grazing_max_deg]`` (default 10°), heading into the surface, from origins half to one
@@ -101,6 +105,8 @@ class DatasetConfig(Config):
     sphere_scale:     outside-in origin sphere radius / half the bounds diagonal (1.2).
     grazing_fraction: fraction of the outside-in rays made grazing (module docstring; 0).
     grazing_max_deg:  the grazing rays' largest angle to the tangent plane (10).
+    inside_fraction:  fraction of the interior rays started just inside the surface (0).
+    inside_depth_voxels: their largest depth below the surface, in voxels (2).
     secondary_tmin_voxels: tmin of secondary rays in voxels (0.05).
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag).
@@ -118,6 +124,8 @@ class DatasetConfig(Config):
     secondary_tmin_voxels: float = 0.05
     grazing_fraction: float = 0.0
     grazing_max_deg: float = 10.0
+    inside_fraction: float = 0.0
+    inside_depth_voxels: float = 2.0
 
     def __post_init__(self):
         fr = (self.outside_fraction, self.secondary_fraction, self.interior_fraction)
@@ -142,7 +150,8 @@ class DatasetConfig(Config):
         if self.sphere_scale < 1.0:
             raise ValueError(f"DatasetConfig.sphere_scale must be >= 1 (origins outside the "
                              f"bounds), got {self.sphere_scale}")
-        for name, hi in (("grazing_fraction", 1.0), ("grazing_max_deg", 90.0)):
+        for name, hi in (("grazing_fraction", 1.0), ("grazing_max_deg", 90.0),
+                         ("inside_fraction", 1.0), ("inside_depth_voxels", 1e6)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= hi:
                 raise ValueError(f"DatasetConfig.{name} must be a number in [0, {hi:g}], got "
@@ -334,6 +343,17 @@ def sample_rays(kind_counts, pose_ids, deformation, thetas, bounds, mesh, resolu
         p = pose_ids[sl]
         o[sl] = lo[p] + rng.uniform(size=(n_int, 3)) * (hi[p] - lo[p])
         d[sl] = _unit_sphere(n_int, rng)
+        n_in = int(round(n_int * config.inside_fraction))
+        if n_in:
+            # just inside the surface: the last n_in interior rays start at a surface point
+            # moved inward along its normal by up to inside_depth_voxels
+            gs = slice(n - n_in, n)
+            pg = pose_ids[gs]
+            x, nd = _surface_points(n_in, pg, deformation, th, mesh, rng, tri_sampler)
+            nd /= np.maximum(np.linalg.norm(nd, axis=1, keepdims=True), 1e-300)
+            depth = rng.uniform(0.0, config.inside_depth_voxels / int(resolution), size=(n_in, 1))
+            o[gs] = x - depth * nd
+            d[gs] = _unit_sphere(n_in, rng)
     nrm = np.linalg.norm(d, axis=1, keepdims=True)
     bad = ~(nrm[:, 0] > 0)
     if bad.any():  # a target exactly at the origin (measure zero): any direction does
