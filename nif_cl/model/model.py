@@ -49,7 +49,7 @@ from .. import runtime
 from ..nn.field import NeuralField
 from ..rt.hits import HitRecord
 from ..rt.rays import (FAR_ORIGIN_DIAGONALS, advance_far_origins, check_interval,
-                       padded_box, slab_entry, validate_rays)
+                       padded_box, slab_entry, unit_directions, validate_rays)
 from ..geometry.mesh import Mesh, NormalizeTransform
 from . import fileformat
 from .config import PRESETS, ModelConfig, _is_int, preset
@@ -298,9 +298,7 @@ class Model:
     def _rays(origins, directions, tmin, tmax):
         o, d, ss, _ = validate_rays(origins, directions)     # the one ray check (rt/rays.py)
         n = o.shape[0]
-        if ss is None:                  # huge or tiny directions: scale by the largest first
-            d = d / np.abs(d).max(axis=1)[:, None]
-        d = d / np.linalg.norm(d, axis=1)[:, None]
+        d = unit_directions(d, ss)
         t0, t1 = check_interval(tmin, tmax, n)
         return o, d, np.broadcast_to(t0, (n,)), np.broadcast_to(t1, (n,))
 
@@ -368,8 +366,6 @@ class Model:
         vc = self._vc.reshape(-1, 3)
         return padded_box(vc.min(axis=0), vc.max(axis=0))
 
-    _slab_entry = staticmethod(slab_entry)
-
     def _start_at_tmin(self, o, d, t0, t1):
         """Rays with ``tmin < 0`` start where their interval meets the padded box
         (:meth:`_padded_box`), in float64: at ``s = max(tmin, t_entry)`` (``o' = o + s d``,
@@ -382,7 +378,7 @@ class Model:
         if not neg.any():
             return o, t0, t1, None
         plo, phi, _, _ = self._padded_box()
-        tn, tf = self._slab_entry(plo, phi, o[neg], d[neg])
+        tn, tf = slab_entry(plo, phi, o[neg], d[neg])
         a, b = t0[neg], t1[neg]
         hit_box = (tn <= tf) & (tf > a) & (tn < b)
         s = np.where(hit_box, np.maximum(a, tn), 0.0)

@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..rt.rays import validate_rays
+from ..rt.rays import unit_directions, validate_rays
 
 __all__ = ["ray_triangles", "ray_hexahedron", "brute_force_segments",
            "brute_force_segments_many", "Segments", "normalize_directions"]
@@ -64,10 +64,7 @@ def normalize_directions(d):
     d = np.asarray(d, dtype=np.float64)
     d2 = d.reshape(-1, 3)
     _, _, ss, _ = validate_rays(np.zeros_like(d2), d2)
-    if ss is None:                    # lengths that over- or underflow: scale first
-        d2 = d2 / np.abs(d2).max(axis=1)[:, None]
-    nrm = np.linalg.norm(d2, axis=1)
-    return (d2 / nrm[:, None]).reshape(d.shape)
+    return unit_directions(d2, ss).reshape(d.shape)
 
 
 def ray_triangles(o, d, tris, tmin=0.0, tmax=np.inf, return_det=False):

@@ -69,7 +69,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..rt.rays import check_interval, validate_rays
+from ..rt.rays import check_interval, unit_directions, validate_rays
 
 from ..geometry.grid import FACE_QUADS
 
@@ -226,9 +226,7 @@ def check_rays(origins, directions, tmin=0.0, tmax=np.inf):
     o, d, ss, _ = validate_rays(origins, directions)
     n = o.shape[0]
     t0, t1 = check_interval(tmin, tmax, n)
-    if ss is None:                    # lengths that over- or underflow: scale first
-        d = d / np.abs(d).max(axis=1)[:, None]
-    d = d / np.linalg.norm(d, axis=1)[:, None]
+    d = unit_directions(d, ss)
     t0 = np.broadcast_to(t0, (n,)).copy()
     t1 = np.broadcast_to(t1, (n,)).copy()
     return o, d, t0, t1

@@ -139,14 +139,15 @@ def _interval_arg(v, n, name):
 
 
 def unit_directions(d, ss=None):
-    """Unit float64 directions, normalized as :func:`prepare_rays` does (``ss``: the squared
-    lengths :func:`validate_rays` returned, or None for the scaled path)."""
+    """Unit float64 directions ``d / np.linalg.norm(d)`` of validated ``(n, 3)`` directions,
+    for the float64 host paths (Model, the twins, the far-origin rule).  ``ss``: the squared
+    lengths :func:`validate_rays` returned; None (lengths that may over- or underflow) scales
+    each row by its largest component first.  (:func:`prepare_rays` keeps its own form, the
+    kernels' float32 directions, bit for bit as before.)"""
     d = np.asarray(d, dtype=np.float64)
-    with np.errstate(invalid="ignore", over="ignore", under="ignore"):
-        if ss is not None:
-            return d / np.sqrt(ss)[:, None]
-        d1 = d / np.abs(d).max(axis=1)[:, None]
-        return d1 / np.sqrt(np.einsum("ij,ij->i", d1, d1))[:, None]
+    if ss is None:
+        d = d / np.abs(d).max(axis=1)[:, None]
+    return d / np.linalg.norm(d, axis=1)[:, None]
 
 
 def padded_box(lo, hi):
@@ -193,9 +194,7 @@ def advance_far_origins(o, d, t0, t1, lo, hi, far_diagonals=FAR_ORIGIN_DIAGONALS
     df = d[far]
     if not unit:
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-            m = np.abs(df).max(axis=1)
-            df = df / m[:, None]
-            df = df / np.linalg.norm(df, axis=1)[:, None]
+            df = unit_directions(df)
         if not (np.isfinite(df).all() and np.isfinite(o[far]).all()):
             return o, t0, t1, None
     near_t = slab_entry(plo, phi, o[far], df)[0]

@@ -244,13 +244,12 @@ class TriangleTracer:
             prepare_rays(origins, directions, tmin, tmax)   # raises the shape error
         tmin, tmax = check_interval(tmin, tmax, o64.shape[0])
         off, s = self.frame
-        if s != 1.0 or off.any():
-            if o64.ndim == 2 and o64.shape[1] == 3:
-                with np.errstate(over="ignore", invalid="ignore"):
-                    o64 = (o64 - off) * s
+        if s != 1.0 or off.any():          # o64 is (n, 3) here: prepare_rays checked it
+            with np.errstate(over="ignore", invalid="ignore"):
+                o64 = (o64 - off) * s
             tmin, tmax = tmin * s, tmax * s
         shift = None
-        if self._bounds is not None and o64.ndim == 2 and o64.shape[1] == 3:
+        if self._bounds is not None:
             d64 = np.asarray(directions, dtype=np.float64)
             if d64.shape == o64.shape:
                 # far origins start near the mesh, in float64 (rays.advance_far_origins)
