@@ -34,6 +34,11 @@ Rows (``--rows``):
   plane), after ``bench/diagnose_accuracy.py`` found most false misses on such rays;
 * ``inside``: half the interior training rays start just inside the surface
   (``DatasetConfig.inside_fraction``; interior rays are ~4x more often false misses).
+* ``hard``, ``hard25``: 10 % / 25 % of each batch drawn from a buffer of hard examples
+  (``TrainConfig.hard_fraction``: the top 5 % of every pool by hit and normal error under
+  the network of the moment);
+* ``ema``: the parameters replaced at the end by their moving average
+  (``TrainConfig.ema_decay`` 0.99).
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -68,14 +73,17 @@ from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 ROWS = ("baseline", "cosine", "K2", "grazing", "cosine+K2")
 EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
-              "cosine+tangent", "cosine+tangent50", "cosine+grazing+inside")
+              "cosine+tangent", "cosine+tangent50", "cosine+grazing+inside",
+              "cosine+grazing+hard", "cosine+grazing+hard25", "cosine+grazing+ema", "ema")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
 
 def row_configs(name, resolution, steps):
+    """``(ModelConfig, DatasetConfig, TrainConfig keywords)`` of a row."""
     cfg = preset("proposed", resolution=resolution)
     ds = DatasetConfig()
+    tk = {}
     parts = name.split("+")
     for part in parts:
         if part == "baseline":
@@ -91,6 +99,10 @@ def row_configs(name, resolution, steps):
             ds = dataclasses.replace(ds, grazing_fraction=0.3 if part == "tangent" else 0.5)
         elif part == "inside":
             ds = dataclasses.replace(ds, inside_fraction=0.5)
+        elif part in ("hard", "hard25"):
+            tk["hard_fraction"] = 0.1 if part == "hard" else 0.25
+        elif part == "ema":
+            tk["ema_decay"] = 0.99
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
@@ -100,7 +112,7 @@ def row_configs(name, resolution, steps):
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, optimizer=opt))
         else:
             raise ValueError(f"unknown row part {part!r}; rows: {', '.join(ROWS + EXTRA_ROWS)}")
-    return cfg, ds
+    return cfg, ds, tk
 
 
 def p95(parts):
@@ -205,11 +217,11 @@ def main(argv=None):
         except (OSError, ValueError):
             pass
     for name in [r.strip() for r in args.rows.split(",") if r.strip()]:
-        cfg, ds = row_configs(name, args.resolution, args.steps)
+        cfg, ds, tk = row_configs(name, args.resolution, args.steps)
         model = Model(raw, fam, cfg, queue=q, seed=args.seed)
         t0 = time.perf_counter()
         train(model, TrainConfig(steps=args.steps, batch_size=args.batch, seed=args.seed,
-                                 dataset=ds, progress=False))
+                                 dataset=ds, progress=False, **tk))
         train_s = time.perf_counter() - t0
         rest = model.mesh
         rng = np.random.default_rng(args.seed + 1000)

@@ -189,3 +189,94 @@ def test_cosine_lr_schedule_ends_with_the_run(mesh):
     assert m.field.config.optimizer.total_steps == 24
     with pytest.raises(ValueError, match="lr_schedule must be None or 'cosine'"):
         TrainConfig(lr_schedule="linear")
+
+
+def test_hard_example_buffer_and_scores(mesh):
+    """The hard-example pieces: hard_scores is 0 for a sample whose targets are the
+    network's own answers and grows with the hit and normal errors; the buffer keeps the
+    newest ``cap`` samples in order; bad settings are refused by name."""
+    from nif_cl.nn.loss import TARGET_SLICES
+    from nif_cl.training.trainer import _HardBuffer, hard_scores
+
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R), seed=0)
+    f = m.field
+    rng = np.random.default_rng(3)
+    n = 64
+    pts = rng.uniform(0.2, 0.8, (n, f.config.n_points, 3)).astype(np.float32)
+    valid = np.ones((n, f.config.n_points), np.uint8)
+    flags = np.zeros((n, f.config.n_flags), np.uint8)
+    out = f.infer(pts, valid, flags)
+    tg = np.zeros((n, 8), np.float32)
+    p = out["hit_probability"]
+    # hits with the predicted normal: score |p - 1|; misses: score p
+    tg[:32, TARGET_SLICES["hit"]] = 1.0
+    tg[:32, TARGET_SLICES["normal"]] = out["normal"][:32]
+    s = hard_scores(f, pts, valid, flags, tg)
+    np.testing.assert_allclose(s[:32], 1.0 - p[:32], atol=1e-6)   # float32 p, unit normals
+    np.testing.assert_allclose(s[32:], p[32:], atol=0)
+    # the opposite normal adds exactly 1 (= (1 - (-1)) / 2)
+    tg2 = tg.copy()
+    tg2[:32, TARGET_SLICES["normal"]] *= -1
+    np.testing.assert_allclose(hard_scores(f, pts, valid, flags, tg2)[:32] - s[:32], 1.0,
+                               atol=1e-5)
+
+    class P:
+        pass
+    pool = P()
+    for k in _HardBuffer.NAMES:
+        setattr(pool, k, np.arange(10)[:, None] * np.ones((1, 2)))
+    b = _HardBuffer(7)
+    b.add(pool, np.arange(5))
+    b.add(pool, np.array([], int))
+    b.add(pool, np.arange(5, 10))
+    assert b.n == 7
+    np.testing.assert_array_equal(b.arrays()["labels"][:, 0], np.arange(3, 10))
+    b.add(pool, np.array([0]))
+    np.testing.assert_array_equal(b.arrays()["points"][:, 0], [4, 5, 6, 7, 8, 9, 0])
+    for kw, name in (({"hard_fraction": 1.5}, "hard_fraction"),
+                     ({"hard_quantile": 0.0}, "hard_quantile"),
+                     ({"hard_buffer": 0}, "hard_buffer"),
+                     ({"hard_buffer": (1 << 22) + 1}, "hard_buffer"),
+                     ({"ema_decay": 1.0}, "ema_decay"),
+                     ({"ema_decay": float("nan")}, "ema_decay")):
+        with pytest.raises(ValueError, match=name):
+            TrainConfig(**kw)
+
+
+def test_hard_examples_train_deterministically(mesh):
+    """hard_fraction > 0 changes the batches (other parameters than without it), the same
+    seed gives the same parameters, and a batch made only of hard examples works."""
+    cfg = small(steps=12, batch_size=1024, validate_every=0,
+                dataset=DatasetConfig(rays_per_chunk=4096, poses_per_chunk=4,
+                                      refresh_every=4))
+    runs = []
+    for hf in (0.0, 0.25, 0.25, 1.0):
+        m = Model(mesh, deform.Twist(), preset("proposed", resolution=R), seed=0)
+        rep = train(m, TrainConfig(**{**cfg.__dict__, "hard_fraction": hf}))
+        assert all(e["finite"] for e in rep.history) and rep.n_samples_trained == 12 * 1024
+        runs.append(m.field.get_params())
+    assert not np.array_equal(runs[0], runs[1])
+    assert np.array_equal(runs[1], runs[2])
+    assert not np.array_equal(runs[1], runs[3])
+
+
+def test_ema_replaces_params_with_their_average(mesh):
+    """ema_decay: the final parameters are the float64 moving average of the parameters
+    after every step, started at the initial ones (recomputed here from a callback), cast
+    to float32: equal to the last bit."""
+    d = 0.8
+    cfg = small(steps=8, batch_size=512, validate_every=0, ema_decay=d,
+                dataset=DatasetConfig(rays_per_chunk=4096, poses_per_chunk=2, refresh_every=0))
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R), seed=0)
+    ema = [m.field.get_params().astype(np.float64)]
+
+    def cb(step, model, entry):
+        ema[0] = ema[0] * d
+        ema[0] += (1.0 - d) * model.field.get_params()
+
+    train(m, cfg, callback=cb)
+    got = m.field.get_params()
+    assert np.array_equal(got, ema[0].astype(np.float32))
+    m2 = Model(mesh, deform.Twist(), preset("proposed", resolution=R), seed=0)
+    train(m2, TrainConfig(**{**cfg.__dict__, "ema_decay": None}))
+    assert not np.array_equal(got, m2.field.get_params())

@@ -23,6 +23,16 @@ checkpoints and a divergence guard (issue 5 "Trainer").
   record keeps the TrainConfig, as for ``learning_rate``).  On the default scene at the quickstart budget it
   took the held-out normal error from 7.4° to 5.6° and the distance error from 0.17 to
   0.13 voxels (``bench/ablation_accuracy.py``, rows ``baseline`` and ``cosine``).
+* **Hard examples** (``hard_fraction > 0``; default 0: the draws above, unchanged).  Each
+  new pool is scored with the current network (:func:`hard_scores`: ``|p(hit) − y|``, plus
+  ``(1 − n̂·n)/2`` on hit samples), and its ``hard_quantile`` highest-scoring samples enter a
+  first-in-first-out buffer of at most ``hard_buffer`` samples (from every pool so far); each
+  batch then takes ``round(hard_fraction · batch_size)`` samples drawn uniformly (with
+  replacement) from that buffer and the rest from the pool as above.
+* **Weight averaging** (``ema_decay``, default None: off): an exponential moving average
+  of every parameter, ``a ← d·a + (1−d)·θ`` after each step (kept on the host, restarted at
+  a divergence restore), replaces the parameters at the end of the run (the Adam moments
+  are those of the last step).
 * **Validation** every ``validate_every`` steps and at the end, on ``n_val_poses`` held-out
   poses with ``val_rays`` rays each (the dataset's ray mix), fixed for the run:
   :func:`nif_cl.evaluation.metrics.compare` of ``model.trace`` against the linearized ground truth of
@@ -67,7 +77,7 @@ from ..nn.loss import TASKS, Loss, check_targets
 from ..rt.traverse import Traverser
 
 __all__ = ["TrainConfig", "TrainReport", "train", "TrainingDivergedError",
-           "VALIDATION_STREAM", "validate"]
+           "VALIDATION_STREAM", "hard_scores", "validate"]
 
 VALIDATION_STREAM = 0x7A11_DA7E
 
@@ -75,6 +85,7 @@ VALIDATION_STREAM = 0x7A11_DA7E
 #: Largest sizes :class:`TrainConfig` accepts (memory is allocated in proportion to them).
 MAX_SIZES = {
     "batch_size": 1 << 21,   # 2 097 152 samples, 128 x the default
+    "hard_buffer": 1 << 22,  # 4 194 304 samples
     "val_rays": 1 << 22,     # 4 194 304 rays per validation pose
     "n_val_poses": 1024,
 }
@@ -84,6 +95,8 @@ _SIZE_REASONS = {
     "val_rays": "the validation rays, their references and traversals stay in memory "
                 "for the whole run",
     "n_val_poses": "every validation pose keeps its rays and references for the whole run",
+    "hard_buffer": "the hard-example buffer keeps its samples (about 100 bytes each at K = 1) "
+                   "in host memory for the whole run",
 }
 
 
@@ -124,13 +137,21 @@ class TrainConfig(Config):
     #: a finite step loss with ``|loss|`` above this also counts as divergence (None: off);
     #: the losses of every preset are O(1)-O(10) while training works
     loss_limit: float | None = 1e6
+    #: share of each batch drawn from the hard-example buffer (module docstring; 0 = off)
+    hard_fraction: float = 0.0
+    #: share of each new pool (the highest scores) added to the buffer
+    hard_quantile: float = 0.05
+    #: the buffer's capacity in samples (FIFO)
+    hard_buffer: int = 65536
+    #: exponential-moving-average decay of the parameters (None = off; e.g. 0.99)
+    ema_decay: float | None = None
 
     def __post_init__(self):
         # numpy scalars are accepted wherever ints / floats are, and stored as Python
         # numbers (so to_dict() stays JSON-serializable, e.g. in a model file)
         for name, lo in (("steps", 0), ("batch_size", 1), ("seed", 0), ("validate_every", 0),
                          ("n_val_poses", 0), ("val_rays", 1), ("checkpoint_every", 1),
-                         ("snapshot_every", 1), ("max_recoveries", 0)):
+                         ("snapshot_every", 1), ("max_recoveries", 0), ("hard_buffer", 1)):
             v = getattr(self, name)
             if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= {lo}, got {v!r}")
@@ -152,6 +173,18 @@ class TrainConfig(Config):
                 raise ValueError(f"TrainConfig.loss_limit must be a finite number > 0 or None, "
                                  f"got {self.loss_limit!r}")
             object.__setattr__(self, "loss_limit", float(self.loss_limit))
+        for name, lo_open in (("hard_fraction", False), ("hard_quantile", True)):
+            v = getattr(self, name)
+            if not (_real(v) and math.isfinite(v) and (0 < v if lo_open else 0 <= v) and v <= 1):
+                raise ValueError(f"TrainConfig.{name} must be a number in "
+                                 f"{'(0' if lo_open else '[0'}, 1], got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.ema_decay is not None:
+            v = self.ema_decay
+            if not (_real(v) and math.isfinite(v) and 0 < v < 1):
+                raise ValueError(f"TrainConfig.ema_decay must be a number in (0, 1) or None, "
+                                 f"got {v!r}")
+            object.__setattr__(self, "ema_decay", float(v))
         if self.lr_schedule not in (None, "cosine"):
             raise ValueError(f"TrainConfig.lr_schedule must be None or 'cosine', got "
                              f"{self.lr_schedule!r}")
@@ -231,6 +264,54 @@ class _Pool:
             self._pos += take
             need -= take
         return np.concatenate(parts)
+
+
+def hard_scores(field, points, valid, flags, targets) -> np.ndarray:
+    """Per-sample difficulty under the current network: ``|p(hit) − y|`` plus, on hit samples
+    (``y = 1``), ``(1 − n̂·n)/2`` with ``n̂`` the predicted and ``n`` the target normal (both
+    in the network's normal space); in ``[0, 2]``."""
+    from ..nn.loss import TARGET_SLICES
+
+    out = field.infer(points, valid, flags)
+    y = targets[:, TARGET_SLICES["hit"]].astype(np.float64)
+    s = np.abs(out["hit_probability"].astype(np.float64) - y)
+    nt = targets[:, TARGET_SLICES["normal"]].astype(np.float64)
+    cos = np.sum(out["normal"].astype(np.float64) * nt, axis=1)
+    return s + np.where(y > 0.5, 0.5 * (1.0 - np.clip(cos, -1.0, 1.0)), 0.0)
+
+
+class _HardBuffer:
+    """FIFO of hard samples (the arrays of :class:`_Pool`), ``cap`` at most."""
+
+    NAMES = ("points", "valid", "flags", "targets", "labels")
+
+    def __init__(self, cap):
+        self.cap = int(cap)
+        self.parts = []
+        self.n = 0
+        self._cat = None
+
+    def add(self, pool, idx):
+        if idx.size == 0:
+            return
+        self.parts.append({k: getattr(pool, k)[idx] for k in self.NAMES})
+        self.n += int(idx.size)
+        while self.n > self.cap:
+            first = self.parts[0]
+            extra = self.n - self.cap
+            m = first["labels"].shape[0]
+            if m <= extra:
+                self.parts.pop(0)
+                self.n -= m
+            else:
+                self.parts[0] = {k: v[extra:] for k, v in first.items()}
+                self.n -= extra
+        self._cat = None
+
+    def arrays(self):
+        if self._cat is None:
+            self._cat = {k: np.concatenate([p[k] for p in self.parts]) for k in self.NAMES}
+        return self._cat
 
 
 def _read_log_vars(field):
@@ -327,6 +408,9 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
     report.val_poses = val_thetas.tolist()
     report.validate_s += time.perf_counter() - t0
 
+    hard = _HardBuffer(cfg.hard_buffer) if cfg.hard_fraction > 0 else None
+    n_hard = int(round(cfg.hard_fraction * cfg.batch_size)) if hard is not None else 0
+
     def new_pool():
         t = time.perf_counter()
         if model.config.static_pose:
@@ -335,6 +419,10 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
             thetas, _ = sample_poses(fam, cfg.dataset.poses_per_chunk, rng, gen.traverser)
         s = gen.generate(thetas, cfg.dataset.rays_per_chunk, rng)
         pool = _Pool(s, model.n_materials, rng)
+        if hard is not None:
+            sc = hard_scores(field, pool.points, pool.valid, pool.flags, pool.targets)
+            k = int(round(cfg.hard_quantile * pool.n))
+            hard.add(pool, np.sort(np.argsort(-sc, kind="stable")[:k]))
         report.generate_s += time.perf_counter() - t
         report.train_poses.extend(thetas.tolist())
         report.pools.append({"step": len(report.history), "n_samples": len(s),
@@ -367,6 +455,8 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
                 f"training diverged at step {step} ({reason}) after {len(report.recoveries)} "
                 f"restores; last learning rate {field.config.optimizer.learning_rate:g}")
         field.load_state_dict(snap["state"])
+        if ema is not None:
+            ema[:] = snap["state"]["params"]
         lr = field.config.optimizer.learning_rate * cfg.divergence_lr_factor
         field.set_learning_rate(lr)
         msg = (f"nif_cl.train: {reason} at step {step}: restored the parameters of step "
@@ -384,6 +474,8 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
         bar = tqdm(total=cfg.steps, desc="train", unit="step", file=sys.stderr,
                    dynamic_ncols=True)
     snap = {}
+    ema = (field.get_params().astype(np.float64)
+           if cfg.ema_decay is not None and cfg.steps > 0 else None)
     pool = new_pool() if cfg.steps > 0 else None
     snapshot(0)
     B = int(cfg.batch_size)
@@ -392,17 +484,26 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
             refresh = cfg.dataset.refresh_every
             if refresh and step > 1 and (step - 1) % refresh == 0:
                 pool = new_pool()
-            idx = pool.batch_indices(B)
+            if n_hard and hard.n:
+                idx = pool.batch_indices(B - n_hard) if B > n_hard else np.zeros(0, np.int64)
+                hb = hard.arrays()
+                hi = rng.integers(0, hard.n, n_hard)
+                arrs = [np.concatenate([getattr(pool, k)[idx], hb[k][hi]])
+                        for k in _HardBuffer.NAMES]
+            else:
+                idx = pool.batch_indices(B)
+                arrs = [getattr(pool, k)[idx] for k in _HardBuffer.NAMES]
             ts = time.perf_counter()
             lr = field.learning_rate
-            buf = field.enqueue_train_step(
-                cla.to_device(q, pool.points[idx]), cla.to_device(q, pool.valid[idx]),
-                cla.to_device(q, pool.flags[idx]), cla.to_device(q, pool.targets[idx]),
-                cla.to_device(q, pool.labels[idx]))
+            buf = field.enqueue_train_step(*[cla.to_device(q, a) for a in arrs])
             terms = Loss.read(buf)
             s = _read_log_vars(field)
             report.train_s += time.perf_counter() - ts
             report.n_samples_trained += B
+            if ema is not None:
+                d = cfg.ema_decay
+                ema *= d
+                ema += (1.0 - d) * field.get_params()
             entry = _entry(step, terms, s, lr)
             report.history.append(entry)
             if not terms.finite:
@@ -430,6 +531,10 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
             bar.close()
     if cfg.steps and not params_finite():  # e.g. a callback broke them after the last check
         recover(len(report.history), "non-finite parameters at the end")
+    if ema is not None and report.history and np.isfinite(ema).all():
+        field.set_params(ema.astype(np.float32))
+        if cfg.validate_every:
+            do_validate(len(report.history))
     if report.stopped_early and cfg.validate_every:
         do_validate(len(report.history))
     report.wall_s = time.perf_counter() - t_wall
