@@ -185,8 +185,11 @@ def test_committed_model_file_dicts_come_back_exactly():
     later = {"grazing_fraction": 0.0, "grazing_max_deg": 10.0, "inside_fraction": 0.0,
              "inside_depth_voxels": 2.0}
     assert not set(later) & set(tc["dataset"])
-    assert "lr_schedule" not in tc           # TrainConfig.lr_schedule came later as well
-    assert TrainConfig.from_dict(tc).to_dict() == {**tc, "lr_schedule": None,
+    # TrainConfig.lr_schedule, hard_* and ema_decay came later as well
+    later_tc = {"lr_schedule": None, "hard_fraction": 0.0, "hard_quantile": 0.05,
+                "hard_buffer": 65536, "ema_decay": None}
+    assert not set(later_tc) & set(tc)
+    assert TrainConfig.from_dict(tc).to_dict() == {**tc, **later_tc,
                                                    "dataset": {**tc["dataset"], **later}}
     mc = ModelConfig.from_json(json.dumps(hdr["config"]))
     assert mc.field.encoding.log2_hashmap_size == 10 and mc.preset == "proposed"
