@@ -39,6 +39,8 @@ Rows (``--rows``):
   the network of the moment);
 * ``ema``: the parameters replaced at the end by their moving average
   (``TrainConfig.ema_decay`` 0.99).
+* ``mid``: the encoding also sees each segment's midpoint (``FieldConfig.midpoints``: 3
+  points per window instead of 2, n_in 127 instead of 85).
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -74,7 +76,8 @@ from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 ROWS = ("baseline", "cosine", "K2", "grazing", "cosine+K2")
 EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+tangent", "cosine+tangent50", "cosine+grazing+inside",
-              "cosine+grazing+hard", "cosine+grazing+hard25", "cosine+grazing+ema", "ema")
+              "cosine+grazing+hard", "cosine+grazing+hard25", "cosine+grazing+ema", "ema",
+              "cosine+grazing+mid", "cosine+mid")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -103,6 +106,8 @@ def row_configs(name, resolution, steps):
             tk["hard_fraction"] = 0.1 if part == "hard" else 0.25
         elif part == "ema":
             tk["ema_decay"] = 0.99
+        elif part == "mid":
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, midpoints=True))
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

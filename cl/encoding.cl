@@ -370,3 +370,34 @@ __kernel void write_flags(const __global uchar *valid, const int n_flags,
     const int k = gid - n * n_flags;
     inputs[(size_t)n * (size_t)stride + (size_t)col + k] = valid[gid] ? 1.0f : 0.0f;
 }
+
+/* Window midpoints (FieldConfig.midpoints): out (N, P + P/2, 3) = the P given points of each
+ * sample, then the midpoint 0.5f * (p[2s] + p[2s+1]) of each consecutive pair s (a window's
+ * segment: entry, exit); out_valid likewise, a midpoint valid when both ends are (has_valid
+ * = 0: valid / out_valid unused).  One work-item per output point.  Twin:
+ * nif_cl.reference.encoding.window_midpoints (bit for bit: one add, one exact halving). */
+__kernel void window_midpoints(const __global float *points, const __global uchar *valid,
+                               const int has_valid, const int n_samples, const int n_points,
+                               __global float *out, __global uchar *out_valid)
+{
+    const int n_out = n_points + n_points / 2;
+    const int gid = (int)get_global_id(0);
+    if (gid >= n_samples * n_out) return;
+    const int n = gid / n_out;
+    const int j = gid - n * n_out;
+    const size_t src = (size_t)n * (size_t)n_points;
+    __global float *o = out + 3 * (size_t)gid;
+    if (j < n_points) {
+        const __global float *p = points + 3 * (src + (size_t)j);
+        o[0] = p[0]; o[1] = p[1]; o[2] = p[2];
+        if (has_valid) out_valid[gid] = valid[src + (size_t)j];
+    } else {
+        const size_t s = 2 * (size_t)(j - n_points);
+        const __global float *a = points + 3 * (src + s);
+        const __global float *b = a + 3;
+        o[0] = (a[0] + b[0]) * 0.5f;
+        o[1] = (a[1] + b[1]) * 0.5f;
+        o[2] = (a[2] + b[2]) * 0.5f;
+        if (has_valid) out_valid[gid] = (uchar)(valid[src + s] && valid[src + s + 1]);
+    }
+}

@@ -172,14 +172,19 @@ def test_committed_model_file_dicts_come_back_exactly():
     """The configs of tests/data/model_v1_small.nif (written before the base): from_dict
     accepts them and to_dict writes them again key for key, so files keep their bytes.
     (ModelConfig.hit_threshold came later: the old file has no such key, and it loads with
-    the default 0.5, the threshold that file was made with.)"""
+    the default 0.5, the threshold that file was made with; likewise FieldConfig.midpoints,
+    False.)"""
     raw = (DATA / "model_v1_small.nif").read_bytes()
     _, _, n = struct.unpack("<8sIQ", raw[:20])
     hdr = json.loads(raw[20:20 + n])
     assert "hit_threshold" not in hdr["config"]
-    assert ModelConfig.from_dict(hdr["config"]).to_dict() == {**hdr["config"],
-                                                              "hit_threshold": 0.5}
-    assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == hdr["field_config"]
+    # FieldConfig.midpoints came later too: the old file loads with False (2 points a window)
+    assert "midpoints" not in hdr["field_config"] and "midpoints" not in hdr["config"]["field"]
+    assert ModelConfig.from_dict(hdr["config"]).to_dict() == {
+        **hdr["config"], "hit_threshold": 0.5,
+        "field": {**hdr["config"]["field"], "midpoints": False}}
+    assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == {**hdr["field_config"],
+                                                                    "midpoints": False}
     tc = hdr["training"]["train_config"]
     # DatasetConfig.grazing_* / inside_* came later too: defaults filled in
     later = {"grazing_fraction": 0.0, "grazing_max_deg": 10.0, "inside_fraction": 0.0,

@@ -495,3 +495,40 @@ def test_assemble_window_and_flags(queue):
     np.testing.assert_array_equal(dev.get(), host)
     with pytest.raises(ValueError, match="width"):
         enc.write_flags(valid, dev, 8)
+
+
+def test_window_midpoints_kernel_equals_twin(queue):
+    """cl/encoding.cl window_midpoints against reference.encoding.window_midpoints: equal bit
+    for bit (one float32 add and an exact halving on both sides), with and without valid,
+    for K = 1 and 3; odd P and mismatched shapes refused."""
+    import pyopencl.array as cla
+
+    from nif_cl.reference.encoding import window_midpoints
+
+    enc = Encoding(EncodingConfig(), queue)
+    rng = np.random.default_rng(31)
+    for n, P in ((1, 2), (257, 2), (100, 6)):
+        pts = rng.uniform(-2.0, 3.0, (n, P, 3)).astype(np.float32)
+        pts[0, 0] = [1e38, -1e38, 3e38]          # overflowing sums: inf, as on the host
+        pts[0, 1] = [3e38, -1e38, 3e38]
+        val = rng.random((n, P)) > 0.3
+        want, want_v = window_midpoints(pts, val)
+        m = P + P // 2
+        op = cla.empty(queue, (n, m, 3), np.float32)
+        ov = cla.empty(queue, (n, m), np.uint8)
+        enc.window_midpoints(cla.to_device(queue, pts),
+                             cla.to_device(queue, val.astype(np.uint8)), op, ov)
+        got = op.get()
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+        assert np.array_equal(ov.get().astype(bool), want_v)
+        enc.window_midpoints(cla.to_device(queue, pts), None, op, None)
+        assert np.array_equal(op.get().view(np.uint32), want.view(np.uint32))
+        assert window_midpoints(pts)[1] is None
+    d = cla.zeros(queue, (4, 3, 3), np.float32)
+    with pytest.raises(ValueError, match="P even"):
+        enc.window_midpoints(d, None, cla.zeros(queue, (4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="out_points"):
+        enc.window_midpoints(cla.zeros(queue, (4, 2, 3), np.float32), None,
+                             cla.zeros(queue, (4, 2, 3), np.float32))
+    with pytest.raises(ValueError, match="P even"):
+        window_midpoints(np.zeros((2, 3, 3)))

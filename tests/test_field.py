@@ -391,3 +391,37 @@ def test_determinism_and_state_roundtrip(queue):
     other = NeuralField(FieldConfig(n_points=2, n_flags=1, n_materials=2), queue)
     with pytest.raises(ValueError, match="different model"):
         other.load_state_dict(state)
+
+
+def test_midpoints_field_is_a_plain_field_of_expanded_points(queue):
+    """FieldConfig.midpoints (K = 2: 4 points + 2 midpoints): infer and two training steps
+    equal, bit for bit, a plain 6-point field with the same parameters fed the twin's
+    expanded points (reference.encoding.window_midpoints), with some invalid slots; the
+    midpoint scratch is reused for smaller batches; odd n_points and non-bool values are
+    refused; the dict round-trips."""
+    from nif_cl.reference.encoding import window_midpoints
+
+    cfg = FieldConfig(n_points=4, n_flags=2, n_materials=3, midpoints=True)
+    assert cfg.n_encoded_points == 6 and cfg.n_in == 6 * 42 + 2
+    assert FieldConfig.from_dict(cfg.to_dict()) == cfg
+    A = NeuralField(cfg, queue, seed=5)
+    B = NeuralField(FieldConfig(n_points=6, n_flags=2, n_materials=3), queue, seed=0)
+    B.set_params(A.get_params())
+    rng = np.random.default_rng(41)
+    for n in (700, 300):
+        pts, valid, _, t, lab = _batch(rng, n, p=4)
+        valid[rng.random(n) < 0.3, 1] = False
+        flags = valid[:, 1::2].astype(np.uint8)
+        pe, ve = window_midpoints(pts, valid)
+        ra, rb = A.infer(pts, valid, flags), B.infer(pe, ve, flags)
+        for k in ra:
+            assert np.array_equal(ra[k], rb[k]), k
+        sa = A.train_step(pts, valid, flags, t, lab)
+        sb = B.train_step(pe, ve, flags, t, lab)
+        assert sa.total == sb.total
+        assert np.array_equal(A.get_params(), B.get_params())
+    assert A._mid["cap"] == 700
+    with pytest.raises(ValueError, match="even n_points"):
+        FieldConfig(n_points=3, midpoints=True)
+    with pytest.raises(ValueError, match="midpoints must be True or False"):
+        FieldConfig(midpoints=1)

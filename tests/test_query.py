@@ -399,3 +399,48 @@ def test_pose_outside_box_warns_or_raises_and_unrepresentable_raises(mesh):
         with pytest.raises(UnrepresentablePoseError, match="cannot be represented"):
             m.trace(o, d, np.array([bad]))
     m.trace(o, d, np.array([1.0]))          # a good pose still works after the errors
+
+
+def test_engine_with_midpoints(mesh):
+    """FieldConfig.midpoints through the whole query: the device engine (midpoints computed
+    by window_midpoints on the device) gives exactly the answers of the engine fed by a
+    host oracle that expands each window with the numpy twin
+    (reference.encoding.window_midpoints) and runs a plain field of 3K points with the same
+    parameters; and the model file keeps the setting."""
+    import dataclasses
+
+    from nif_cl.nn.field import NeuralField
+    from nif_cl.reference.encoding import window_midpoints
+
+    cfg = preset("proposed", resolution=R, segments_per_query=2, max_segments=2)
+    cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, midpoints=True))
+    m = Model(mesh, deform.Twist(), cfg, seed=3)
+    assert m.field.config.midpoints and m.field.n_in == 6 * 42 + 2
+    p = m.field.get_params()
+    b = m.field.layout["encoding"]
+    p[b.offset:b.end] = np.random.default_rng(8).uniform(-3.0, 3.0, b.size)
+    m.field.set_params(p)
+    plain = NeuralField(dataclasses.replace(m.field_config, n_points=6, midpoints=False),
+                        m.queue)
+    plain.set_params(p)
+
+    class Expand:
+        def infer(self, points, valid=None, flags=None):
+            pe, ve = window_midpoints(points, valid)
+            return plain.infer(pe, ve, flags)
+
+    rng = np.random.default_rng(22)
+    theta = np.array([-1.5])
+    o, d, tmin = rays_for(m, theta, 2000, rng)
+    a = m.trace(o, d, theta, tmin=tmin)
+    assert 20 < a["hit"].sum() < 1980
+    field = m.field
+    m.field = Expand()
+    try:
+        e = m.trace(o, d, theta, tmin=tmin)
+    finally:
+        m.field = field
+    _assert_same(a, e, 0.0, "midpoints")
+    m2 = Model.from_bytes(m.to_bytes(), queue=m.queue)
+    assert m2.field.config.midpoints
+    _assert_same(a, m2.trace(o, d, theta, tmin=tmin), 0.0, "reloaded")

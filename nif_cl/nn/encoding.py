@@ -349,6 +349,7 @@ class Encoding:
                                                local_size=1)
         self._k_reduce = runtime.Launcher(self.program_bwd, "reduce_copies", q, local_size=1)
         self._k_flags = runtime.Launcher(self.program, "write_flags", q, local_size=ls)
+        self._k_mid = runtime.Launcher(self.program, "window_midpoints", q, local_size=ls)
         self.n_copies = max(1, self.info.compute_units)
         self._scratch = None
         self._dummy_u8 = None
@@ -553,6 +554,35 @@ class Encoding:
         return self._k_flags(self.queue, n * k, v.data,
                              np.int32(k), inp.data, np.int32(inp.shape[1]), np.int32(col),
                              np.int32(n), wait_for=wait_for)
+
+    def window_midpoints(self, points, valid, out_points, out_valid=None, wait_for=None):
+        """Enqueue ``out_points (N, P + P/2, 3) =`` the DEVICE ``points (N, P, 3)`` (P even)
+        followed by the midpoint of each consecutive pair (``FieldConfig.midpoints``; twin
+        :func:`nif_cl.reference.encoding.window_midpoints`), and ``out_valid (N, P + P/2)``
+        from ``valid (N, P)`` uint8 (both None: every point valid).  Returns the event."""
+        n, p = int(points.shape[0]), int(points.shape[1])
+        if p % 2 or points.dtype != np.float32 or out_points.dtype != np.float32:
+            raise ValueError(f"window_midpoints needs float32 (N, P, 3) points with P even, "
+                             f"got {points.dtype} {points.shape}")
+        m = p + p // 2
+        if tuple(out_points.shape) != (n, m, 3):
+            raise ValueError(f"out_points must be ({n}, {m}, 3), got {out_points.shape}")
+        has_v = valid is not None
+        if has_v != (out_valid is not None):
+            raise ValueError("valid and out_valid must both be given or both be None")
+        if has_v and (tuple(valid.shape) != (n, p) or tuple(out_valid.shape) != (n, m)):
+            raise ValueError(f"valid must be ({n}, {p}) and out_valid ({n}, {m}), got "
+                             f"{valid.shape} and {out_valid.shape}")
+        if n == 0:
+            return None
+        self._check_count(n, m)
+        if self._dummy_u8 is None:
+            import pyopencl.array as cla
+            self._dummy_u8 = cla.zeros(self.queue, 1, np.uint8)
+        vb = valid.data if has_v else self._dummy_u8.data
+        ob = out_valid.data if has_v else self._dummy_u8.data
+        return self._k_mid(self.queue, n * m, points.data, vb, np.int32(has_v), np.int32(n),
+                           np.int32(p), out_points.data, ob, wait_for=wait_for)
 
     # -------------------------------------------------------------- conveniences (sync)
     def encode(self, params_host, points, valid=None) -> np.ndarray:

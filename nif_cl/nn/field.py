@@ -8,6 +8,9 @@ Data flow of one sample (a query window of ``K`` segments, ``n_points = 2K`` res
   columns ``[0, n_points·F_enc)`` (``F_enc = (2F+1)·L·Fdim``, ordered
   ``[point][gamma][level][feature]``); a point whose ``valid`` entry is False gives zero
   features and receives no gradient.
+* with ``FieldConfig.midpoints`` the encoding also sees each segment's midpoint
+  (``0.5·(entry + exit)`` in float32, appended after the ``n_points``; valid when both ends
+  are), so ``n_points`` becomes ``n_encoded_points = 3K`` in the columns above.
 * ``flags (N, n_flags)`` 0/1 (the K segment-validity flags; default all ones) → the next
   ``n_flags`` columns.  ``n_in = n_points·F_enc + n_flags``
   (:meth:`FieldConfig.resolved_network`).
@@ -104,6 +107,12 @@ class FieldConfig(Config):
     n_points:     encoder points per sample (``2K`` for a window of ``K`` segments; >= 1).
     n_flags:      extra 0/1 input columns (the ``K`` segment-validity flags; >= 0).
     width, hidden_layers, n_materials: used only when ``network`` is None.
+    midpoints:    also encode the midpoint of each consecutive pair of points (a window
+                  segment's entry and exit: ``n_points`` must be even), appended after the
+                  given points, valid when both ends are (default False).  The samples keep
+                  their ``n_points`` points; the field computes the midpoints on the device
+                  (``cl/encoding.cl: window_midpoints``) in training and inference alike.
+                  ``n_in`` grows by ``n_points/2 · F_enc``.
 
     Dicts and JSON: :class:`nif_cl.config.Config`, tagged ``"otype": "NeuralField"``; the
     four component configs nest as their own dicts (``network`` may be None).
@@ -120,6 +129,7 @@ class FieldConfig(Config):
     width: int = 64
     hidden_layers: int = 3
     n_materials: int = 1
+    midpoints: bool = False
 
     def __post_init__(self):
         for name, typ in (("encoding", EncodingConfig), ("loss", LossConfig),
@@ -140,12 +150,24 @@ class FieldConfig(Config):
             if not _is_int(v):
                 raise ValueError(f"FieldConfig.{name} must be an integer, got {v!r}")
             object.__setattr__(self, name, int(v))
+        if not isinstance(self.midpoints, (bool, np.bool_)):
+            raise ValueError(f"FieldConfig.midpoints must be True or False, got "
+                             f"{self.midpoints!r}")
+        object.__setattr__(self, "midpoints", bool(self.midpoints))
+        if self.midpoints and self.n_points % 2:
+            raise ValueError(f"FieldConfig.midpoints needs an even n_points (pairs of segment "
+                             f"ends), got n_points = {self.n_points}")
         self.resolved_network()  # raises ValueError on any inconsistency
 
     @property
+    def n_encoded_points(self) -> int:
+        """Points the encoding sees per sample: ``n_points`` (+ ``n_points/2`` midpoints)."""
+        return self.n_points + (self.n_points // 2 if self.midpoints else 0)
+
+    @property
     def n_encoded(self) -> int:
-        """Input columns written by the encoding: ``n_points · (2F+1)·L·Fdim``."""
-        return self.encoding.n_output_dims(self.n_points)
+        """Input columns written by the encoding: ``n_encoded_points · (2F+1)·L·Fdim``."""
+        return self.encoding.n_output_dims(self.n_encoded_points)
 
     @property
     def n_in(self) -> int:
@@ -158,7 +180,8 @@ class FieldConfig(Config):
                                  hidden_layers=self.hidden_layers, n_materials=self.n_materials)
         if self.network.n_in != self.n_in:
             raise ValueError(f"FieldConfig.network.n_in = {self.network.n_in}, but the encoding "
-                             f"gives {self.n_points}·{self.encoding.n_features_per_point} + "
+                             f"gives {self.n_encoded_points}·"
+                             f"{self.encoding.n_features_per_point} + "
                              f"{self.n_flags} flags = {self.n_in} input columns")
         return self.network
 
@@ -226,6 +249,7 @@ class NeuralField:
             self.grad_mode = self.encoding.grad_mode
         self._bufs = {}
         self._loss_out = None
+        self._mid = None      # midpoint scratch (grown, never shrunk)
 
     # -------------------------------------------------------------- sizes
     @property
@@ -429,10 +453,32 @@ class NeuralField:
             self._bufs[key] = b
         return b
 
+    def _encoded_points(self, points, valid):
+        """The DEVICE points (and valid) the encoding sees: ``points`` themselves, or with
+        ``midpoints`` views of a pooled scratch holding them and their midpoints."""
+        import pyopencl.array as cla
+
+        if not self.config.midpoints:
+            return points, valid
+        n, p = int(points.shape[0]), int(points.shape[1])
+        m = p + p // 2
+        cap = 0 if self._mid is None else self._mid["cap"]
+        if n > cap:
+            cap = max(n, 2 * cap)
+            self._mid = {"cap": cap, "points": cla.empty(self.queue, cap * m * 3, np.float32),
+                         "valid": cla.empty(self.queue, cap * m, np.uint8)}
+        pe = self._mid["points"][:n * m * 3].reshape(n, m, 3)
+        ve = None if valid is None else self._mid["valid"][:n * m].reshape(n, m)
+        self.encoding.window_midpoints(points, valid, pe, ve)
+        return pe, ve
+
     def _enqueue_inputs(self, points, valid, flags, inputs):
-        self.encoding.forward(self.store.params, self._off_enc, points, inputs, 0, valid)
+        """Encode (and flag) into ``inputs``; returns the encoded points and valid."""
+        pe, ve = self._encoded_points(points, valid)
+        self.encoding.forward(self.store.params, self._off_enc, pe, inputs, 0, ve)
         if self.config.n_flags:
             self.encoding.write_flags(flags, inputs, self.config.n_encoded)
+        return pe, ve
 
     # -------------------------------------------------------------- inference
     def enqueue_infer(self, points, valid=None, flags=None):
@@ -524,12 +570,12 @@ class NeuralField:
         b = self._scratch("train", n)
         st = self.store
         st.zero_grad()
-        self._enqueue_inputs(points, valid, flags, b["inputs"])
+        pe, ve = self._enqueue_inputs(points, valid, flags, b["inputs"])
         self.network.train_step(self.loss, st.params, st.grads, b["inputs"], targets, labels,
                                 mlp_offset=self._off_mlp, loss_offset=self._off_loss,
                                 weights=weights, d_inputs=b["d_inputs"],
                                 loss_out=self._loss_out, accumulate=True)
-        self.encoding.backward(st.grads, self._off_enc, points, b["d_inputs"], 0, valid,
+        self.encoding.backward(st.grads, self._off_enc, pe, b["d_inputs"], 0, ve,
                                mode=self.grad_mode)
         self.optimizer.step(loss=self._loss_out)
         return self._loss_out

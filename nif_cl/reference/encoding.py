@@ -88,6 +88,24 @@ def corners(x, res: int, dense: bool, log2_T: int):
     return idx, w
 
 
+def window_midpoints(points, valid=None):
+    """Twin of ``cl/encoding.cl: window_midpoints``: ``points (N, P, 3)`` (P even) →
+    ``(N, P + P/2, 3)`` float32: the given points, then each consecutive pair's midpoint
+    ``(p[2s] + p[2s+1]) · 0.5`` in float32 (the kernel's two roundings, so equal bit for
+    bit); ``valid (N, P)`` → ``(N, P + P/2)`` bool (a midpoint valid when both ends are), or
+    None when ``valid`` is None."""
+    p = np.asarray(points, dtype=np.float32)
+    if p.ndim != 3 or p.shape[2] != 3 or p.shape[1] % 2:
+        raise ValueError(f"points must be (N, P, 3) with P even, got {p.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        mid = (p[:, 0::2] + p[:, 1::2]) * np.float32(0.5)
+    out = np.concatenate([p, mid], axis=1)
+    if valid is None:
+        return out, None
+    v = np.asarray(valid).astype(bool)
+    return out, np.concatenate([v, v[:, 0::2] & v[:, 1::2]], axis=1)
+
+
 def _points_and_mask(points, valid):
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 3 or pts.shape[2] != 3:
