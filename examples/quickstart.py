@@ -5,7 +5,8 @@
 
 The bundled ``default`` scene (a column with rings and a sphere, four materials) under the
 ``twist`` family: trains the ``proposed`` preset (pose distribution, log distance,
-uncertainty weighting, PE∘hash-grid encoding), then
+uncertainty weighting, PE∘hash-grid encoding; the full run also encodes each segment's
+midpoint and decays the learning rate by a cosine), then
 
 * renders one held-out pose with the model beside the exact deformed mesh, with error
   maps (EXR + PNG files of both, and one overview PNG: rows normal / albedo / depth /
@@ -21,6 +22,7 @@ overview image and the other files go beside it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -105,7 +107,13 @@ def main(argv=None) -> int:
     deformation = make_deformation(args.deformation)
     mesh = data.load(args.scene)
     t0 = time.perf_counter()
-    model = Model(mesh, deformation, preset("proposed", resolution=R), queue=q, seed=args.seed)
+    mcfg = preset("proposed", resolution=R)
+    if not args.quick:
+        # full run: each segment's midpoint is encoded too (FieldConfig.midpoints, the
+        # best input of bench/ablation_accuracy.py: normal error 5.3 -> 4.4 deg, distance
+        # 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the exact mesh)
+        mcfg = dataclasses.replace(mcfg, field=dataclasses.replace(mcfg.field, midpoints=True))
+    model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0
     print(f"scene {args.scene!r}: {mesh.n_faces} triangles -> {model.voxels.n_occupied} voxels "
           f"at R={R}; {deformation.name} over "
