@@ -107,7 +107,7 @@ def row_configs(name, resolution, steps):
         elif part == "ema":
             tk["ema_decay"] = 0.99
         elif part == "mid":
-            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, midpoints=True))
+            cfg = dataclasses.replace(cfg, field=cfg.field.with_midpoints())
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

@@ -95,15 +95,21 @@ def dataset_config(rays_per_chunk=32768, poses_per_chunk=16, refresh_every=40):
 
 
 def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8192, seed=0,
-                 queue=None, dataset=None, learning_rate=None, config=None, **train_kw):
+                 queue=None, dataset=None, learning_rate=None, config=None, midpoints=False,
+                 **train_kw):
     """Build and train one model; returns ``(model, report, summary)``.
 
-    ``config`` (a ModelConfig) overrides :func:`paper_config`; ``train_kw`` go to
+    ``config`` (a ModelConfig) overrides :func:`paper_config`; ``midpoints`` sets
+    ``FieldConfig.midpoints``; ``train_kw`` go to
     :class:`~nif_cl.training.trainer.TrainConfig` (e.g. ``max_recoveries``)."""
+    import dataclasses
+
     from nif_cl.model.model import Model
     from nif_cl.training.trainer import TrainConfig, train
 
     cfg = config if config is not None else paper_config(preset_name, resolution)
+    if midpoints:
+        cfg = dataclasses.replace(cfg, field=cfg.field.with_midpoints())
     t0 = time.perf_counter()
     model = Model(mesh, family, cfg, queue=queue, seed=int(seed))
     t_build = time.perf_counter() - t0

@@ -69,12 +69,14 @@ def parse_args(argv=None):
     p.add_argument("--rays", type=int, default=None, help="rays per held-out pose")
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--recipe", choices=("v1", "v2"), default="v1",
+    p.add_argument("--recipe", choices=("v1", "v2", "v3"), default="v1",
                    help="training recipe for every preset: v1 (default) the constant rate and "
                         "default ray mix of the earlier tables; v2 a cosine learning-rate decay "
-                        "over the run and 35 %% secondary rays (the quickstart's, from "
+                        "over the run and 35 %% secondary rays (from "
                         "bench/ablation_accuracy.py; measured: not better here at 1000 steps, "
-                        "bench/results/table_deformed_v2.json)")
+                        "bench/results/table_deformed_v2.json); v3 v1 with segment midpoints "
+                        "as inputs (FieldConfig.midpoints; bench/results/table_deformed_v3.json)."
+                        " Other recipes than v1 write their triptychs to triptychs_<recipe>/")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -133,7 +135,10 @@ def main(argv=None) -> int:
         settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
             **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
             "interior_fraction": 0.2}))
-    tdir = cfg["out"].parent / "triptychs"
+    if cfg["recipe"] == "v3":
+        settings.update(midpoints=True)
+    tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
+                                f"triptychs_{cfg['recipe']}")
     rows, entries, images_written = [], [], []
     for fam_name, scene in cfg["cases"]:
         family = make_family(fam_name)

@@ -112,7 +112,7 @@ def main(argv=None) -> int:
         # full run: each segment's midpoint is encoded too (FieldConfig.midpoints, the
         # best input of bench/ablation_accuracy.py: normal error 5.3 -> 4.4 deg, distance
         # 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the exact mesh)
-        mcfg = dataclasses.replace(mcfg, field=dataclasses.replace(mcfg.field, midpoints=True))
+        mcfg = dataclasses.replace(mcfg, field=mcfg.field.with_midpoints())
     model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0
     print(f"scene {args.scene!r}: {mesh.n_faces} triangles -> {model.voxels.n_occupied} voxels "

@@ -425,3 +425,8 @@ def test_midpoints_field_is_a_plain_field_of_expanded_points(queue):
         FieldConfig(n_points=3, midpoints=True)
     with pytest.raises(ValueError, match="midpoints must be True or False"):
         FieldConfig(midpoints=1)
+    # with_midpoints: a given network's n_in follows (the baseline presets give one)
+    base = FieldConfig(n_points=2, n_flags=1, network=NetworkConfig(n_in=85))
+    wm = base.with_midpoints()
+    assert wm.midpoints and wm.network.n_in == 127 == wm.n_in
+    assert wm.with_midpoints(False) == base

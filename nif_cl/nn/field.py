@@ -159,6 +159,14 @@ class FieldConfig(Config):
                              f"ends), got n_points = {self.n_points}")
         self.resolved_network()  # raises ValueError on any inconsistency
 
+    def with_midpoints(self, on: bool = True) -> "FieldConfig":
+        """This config with ``midpoints = on``; a given network's ``n_in`` follows (the
+        presets' baselines give one)."""
+        f = dataclasses.replace(self, network=None, midpoints=bool(on))
+        if self.network is None:
+            return f
+        return dataclasses.replace(f, network=dataclasses.replace(self.network, n_in=f.n_in))
+
     @property
     def n_encoded_points(self) -> int:
         """Points the encoding sees per sample: ``n_points`` (+ ``n_points/2`` midpoints)."""
