@@ -147,7 +147,7 @@ def references(model, rest, poses, rays, image_size, q):
 
 
 KEYS = ("normal_deg", "distance_mae_voxels", "hit_accuracy", "false_miss_rate",
-        "false_hit_rate", "albedo_psnr", "material_accuracy")
+        "false_hit_rate", "albedo_psnr", "material_accuracy", "wrong_surface_rate")
 
 
 def measure(model, poses, rays, refs, cam, img_ref):

@@ -36,6 +36,12 @@ def test_known_values():
     assert m["false_hit_rate"] == pytest.approx(1 / 2)
     assert m["false_miss_rate"] == pytest.approx(1 / 3)
     assert m["iou"] == pytest.approx(2 / 4)
+    # |dt| = 0.5 = 16 voxels at R = 32 (another surface) and 0: one of two
+    assert m["wrong_surface_rate"] == 0.5
+    # the bound is one voxel, exclusive: 1/32 is not wrong, just above it is
+    r = _res([1, 1], t=[1.0, 1.0])
+    p = _res([1, 1], t=[1.0 + 1 / 32, 1.0 + 1.0001 / 32])
+    assert metrics.compare(p, r, resolution=32)["wrong_surface_rate"] == 0.5
 
 
 def test_nothing_to_average_is_nan_not_zero():

@@ -12,7 +12,11 @@ Over rays where prediction and reference both hit:
   the sign is kept, so a flipped normal counts as 180°);
 - ``albedo_l1``: mean over rays of the per-channel mean |â − a|; ``albedo_psnr``:
   10·log10(1 / MSE) over all channels of those rays (inf when equal);
-- ``material_accuracy``: fraction with the same material id.
+- ``material_accuracy``: fraction with the same material id;
+- ``wrong_surface_rate``: fraction with ``|t̂ − t| > 1`` voxel (``1/R``): a hit on another
+  surface than the exact first one, typically a missed front surface whose ray went on to
+  the back of a closed shell (the speckles of a depth map; they are hits, so neither
+  ``false_miss_rate`` nor the isolated holes count them).
 
 Over all rays:
 
@@ -42,7 +46,7 @@ __all__ = ["compare", "mean_over_poses", "METRIC_NAMES", "image_metrics", "isola
 METRIC_NAMES = (
     "distance_mae", "distance_mae_voxels", "normal_deg", "albedo_l1", "albedo_psnr",
     "material_accuracy", "hit_accuracy", "false_hit_rate", "false_miss_rate", "iou",
-    "n_rays", "n_both_hit",
+    "n_rays", "n_both_hit", "wrong_surface_rate",
 )
 
 
@@ -117,6 +121,7 @@ def compare(pred, ref, resolution: int) -> dict:
         dt = np.abs(np.asarray(pred["t"], np.float64)[both] - np.asarray(ref["t"], np.float64)[both])
         out["distance_mae"] = float(dt.mean())
         out["distance_mae_voxels"] = float(dt.mean() * resolution)
+        out["wrong_surface_rate"] = float(np.mean(dt * resolution > 1.0))
         if "normal" in pred and "normal" in ref:
             cosang = np.sum(_unit(pred["normal"])[both] * _unit(ref["normal"])[both], axis=-1)
             out["normal_deg"] = float(np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0))).mean())
@@ -128,8 +133,8 @@ def compare(pred, ref, resolution: int) -> dict:
         if "material" in pred and "material" in ref:
             out["material_accuracy"] = float(
                 (np.asarray(pred["material"])[both] == np.asarray(ref["material"])[both]).mean())
-    for k in ("distance_mae", "distance_mae_voxels", "normal_deg", "albedo_l1", "albedo_psnr",
-              "material_accuracy"):
+    for k in ("distance_mae", "distance_mae_voxels", "wrong_surface_rate", "normal_deg",
+              "albedo_l1", "albedo_psnr", "material_accuracy"):
         out.setdefault(k, float("nan"))
     out["hit_accuracy"] = _ratio((ph == rh).sum(), n)
     out["false_hit_rate"] = _ratio((ph & ~rh).sum(), (~rh).sum())
