@@ -111,6 +111,10 @@ def parse_args(argv=None):
     p.add_argument("--presets", default=",".join(PRESETS))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-cache", action="store_true")
+    p.add_argument("--midpoints", action="store_true",
+                   help="the hard section's models encode segment midpoints "
+                        "(FieldConfig.midpoints; e.g. --sections hard --out "
+                        "bench/results/stability_mid.json)")
     p.add_argument("--out", default=None)
     for k, v in FULL.items():
         p.add_argument("--" + k.replace("_", "-"), type=type(v), default=None)
@@ -119,6 +123,7 @@ def parse_args(argv=None):
     for k in FULL:
         if getattr(a, k) is not None:
             cfg[k] = getattr(a, k)
+    cfg["midpoints"] = bool(a.midpoints)
     cfg["sections"] = [s for s in a.sections.split(",") if s]
     bad = sorted(set(cfg["sections"]) - set(SECTIONS) - set(EXTRA_SECTIONS))
     if bad:
@@ -444,6 +449,9 @@ def section_hard(cfg, q):
     out = {"settings": {"rays": n, "poses": cfg["hard_poses"]}, "cases": {}}
     settings = dict(resolution=cfg["resolution"], steps=cfg["steps"], batch=cfg["batch"],
                     seed=cfg["seed"])
+    if cfg.get("midpoints"):
+        settings["midpoints"] = True
+        out["settings"]["midpoints"] = True
 
     def record(name, pname, rows, extra=None):
         m = mean_rows(rows)
@@ -459,6 +467,8 @@ def section_hard(cfg, q):
     sheet = plane_mesh()
     sheet_set = dict(resolution=cfg["resolution"], steps=cfg["sheet_steps"],
                      batch=cfg["sheet_batch"], seed=cfg["seed"])
+    if cfg.get("midpoints"):
+        sheet_set["midpoints"] = True
     for pname in [p for p in cfg["presets"] if p != "lsnif-static"]:
         model, summ = load_or_train(sheet, "sheet", "twist", pname, queue=q,
                                     use_cache=cfg["cache"], **sheet_set)
