@@ -169,7 +169,7 @@ def measure(model, poses, rays, refs, cam, img_ref):
     lin["normal_deg_p95"] = p95(ang_lin)
     out["query_rays_per_s"] = sum(len(r[0]) for r in rays) / t_query
     img = render.render(model, cam, poses[0])
-    im = render.image_metrics(img, img_ref)
+    im = render.image_metrics(img, img_ref, 1.0 / R)
     out.update({f"image_{k}": v for k, v in im.items()})
     out["isolated_holes_per_million"] = im["isolated_holes_per_million"]
     return out, lin

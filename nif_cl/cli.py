@@ -490,11 +490,12 @@ def _cmd_render(args) -> int:
         ref = render.render_reference(rest, deformation, theta, cam, queue=q)
         files = render.write_comparison(img, ref, out, "render", 1.0 / R)
         m = metrics.compare(img.as_query(), ref.as_query(), R)
-        m.update(render.image_metrics(img, ref))
+        m.update(render.image_metrics(img, ref, 1.0 / R))
         print("image vs exact: " + ", ".join(
             f"{k}={_fmt(m[k])}" for k in ("hit_accuracy", "distance_mae_voxels", "normal_deg",
                                           "albedo_l1", "material_accuracy", "normal_deg_p95",
-                                          "isolated_holes_per_million")))
+                                          "isolated_holes_per_million",
+                                          "wrong_surface_per_million")))
     else:
         files = img.write(out, "render")
     print(f"wrote {len(files)} files to {out}")

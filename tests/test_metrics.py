@@ -109,6 +109,17 @@ def test_image_metrics_counts_a_speckle_not_an_edge():
     m = metrics.image_metrics(pred, ref, npred, n)
     assert m["normal_deg_median"] == 0.0
     assert abs(m["normal_frac_above_15deg"] - 1 / 23) < 1e-12     # 23 pixels hit in both
+    assert np.isnan(m["wrong_surface_per_million"])       # no depths given
+    # wrong surface: both hit, depth off by more than one voxel (0.125 here: exact in binary)
+    t = np.ones((9, 9))
+    tp = t.copy()
+    tp[3, 4] = 1.5              # the back of the shell
+    tp[3, 5] = 1.125            # exactly one voxel: not counted
+    tp[4, 4] = 9.0              # a miss in pred: not counted whatever its depth
+    m = metrics.image_metrics(pred, ref, npred, n, tp, t, 0.125)
+    assert m["wrong_surface_pixels"] == 1 and m["wrong_surface_per_million"] == 1e6 / 25
+    with pytest.raises(ValueError, match="depths must be"):
+        metrics.image_metrics(pred, ref, None, None, tp[:8], t, 0.125)
     with pytest.raises(ValueError, match="2-D images of one shape"):
         metrics.image_metrics(pred.ravel(), ref.ravel())
     with pytest.raises(ValueError, match="2-D images of one shape"):

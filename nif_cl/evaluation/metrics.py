@@ -34,7 +34,10 @@ Over an image (:func:`image_metrics`, the render error maps):
   neighbours are predicted hits (neighbours outside the image count as misses): the speckle
   holes a renderer shows; ``isolated_holes_per_million`` per million reference-hit pixels;
 - ``normal_deg_median``, ``normal_deg_p95``, ``normal_frac_above_15deg``: the distribution
-  of the normal error over pixels where both hit.
+  of the normal error over pixels where both hit;
+- ``wrong_surface_pixels``, ``wrong_surface_per_million`` (per million reference-hit pixels;
+  with depths and the voxel size): pixels where both hit with ``|t̂ − t|`` above one voxel,
+  the depth-map speckles of a missed front surface.
 """
 from __future__ import annotations
 
@@ -51,7 +54,8 @@ METRIC_NAMES = (
 
 
 IMAGE_METRIC_NAMES = ("isolated_holes", "isolated_holes_per_million", "normal_deg_median",
-                      "normal_deg_p95", "normal_frac_above_15deg", "n_ref_hit_pixels")
+                      "normal_deg_p95", "normal_frac_above_15deg", "n_ref_hit_pixels",
+                      "wrong_surface_pixels", "wrong_surface_per_million")
 
 #: a false miss is an isolated hole when at least this many of its 8 neighbours are hits
 HOLE_MIN_NEIGHBOURS = 5
@@ -73,16 +77,30 @@ def isolated_holes(pred_hit, ref_hit, min_neighbours: int = HOLE_MIN_NEIGHBOURS)
     return rh & ~ph & (count >= int(min_neighbours))
 
 
-def image_metrics(pred_hit, ref_hit, pred_normal=None, ref_normal=None) -> dict:
+def image_metrics(pred_hit, ref_hit, pred_normal=None, ref_normal=None, pred_t=None,
+                  ref_t=None, voxel_size=None) -> dict:
     """The image metrics of the module docstring for ``(H, W)`` hit masks and, for the
-    normal-error distribution, ``(H, W, 3)`` normals (omitted: those entries are NaN)."""
+    normal-error distribution, ``(H, W, 3)`` normals, for the wrong-surface pixels ``(H, W)``
+    depths and ``voxel_size`` (omitted: those entries are NaN)."""
     holes = isolated_holes(pred_hit, ref_hit)
     rh = np.asarray(ref_hit, dtype=bool)
     n_ref = int(rh.sum())
     out = {"isolated_holes": int(holes.sum()), "n_ref_hit_pixels": n_ref,
            "isolated_holes_per_million": _ratio(1e6 * holes.sum(), n_ref)}
     nan = float("nan")
-    out.update(normal_deg_median=nan, normal_deg_p95=nan, normal_frac_above_15deg=nan)
+    out.update(normal_deg_median=nan, normal_deg_p95=nan, normal_frac_above_15deg=nan,
+               wrong_surface_pixels=nan, wrong_surface_per_million=nan)
+    if pred_t is not None and ref_t is not None and voxel_size is not None:
+        pt, rt = np.asarray(pred_t, np.float64), np.asarray(ref_t, np.float64)
+        if pt.shape != rh.shape or rt.shape != rh.shape:
+            raise ValueError(f"depths must be {rh.shape} like the hit masks, got {pt.shape} "
+                             f"and {rt.shape}")
+        both = np.asarray(pred_hit, dtype=bool) & rh
+        with np.errstate(invalid="ignore"):
+            wrong = both & (np.abs(np.where(both, pt, 0.0) - np.where(both, rt, 0.0))
+                            > float(voxel_size))
+        out.update(wrong_surface_pixels=int(wrong.sum()),
+                   wrong_surface_per_million=_ratio(1e6 * wrong.sum(), n_ref))
     if pred_normal is not None and ref_normal is not None:
         both = np.asarray(pred_hit, dtype=bool) & rh
         if both.any():

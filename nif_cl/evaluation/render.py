@@ -132,10 +132,11 @@ def error_maps(pred: Image, ref: Image) -> dict:
             "both": both, "isolated_holes": metrics.isolated_holes(pred.hit, ref.hit)}
 
 
-def image_metrics(pred: Image, ref: Image) -> dict:
+def image_metrics(pred: Image, ref: Image, voxel_size: float | None = None) -> dict:
     """:func:`nif_cl.evaluation.metrics.image_metrics` of two images (isolated holes, the
-    normal-error distribution)."""
-    return metrics.image_metrics(pred.hit, ref.hit, pred.normal, ref.normal)
+    normal-error distribution, and with ``voxel_size`` the wrong-surface pixels)."""
+    return metrics.image_metrics(pred.hit, ref.hit, pred.normal, ref.normal, pred.t, ref.t,
+                                 voxel_size)
 
 
 def write_comparison(pred: Image, ref: Image, directory, stem: str, voxel_size: float) -> list:
