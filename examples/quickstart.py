@@ -22,7 +22,6 @@ overview image and the other files go beside it.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -107,12 +106,11 @@ def main(argv=None) -> int:
     deformation = make_deformation(args.deformation)
     mesh = data.load(args.scene)
     t0 = time.perf_counter()
-    mcfg = preset("proposed", resolution=R)
-    if not args.quick:
-        # full run: each segment's midpoint is encoded too (FieldConfig.midpoints, the
-        # best input of bench/ablation_accuracy.py: normal error 5.3 -> 4.4 deg, distance
-        # 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the exact mesh)
-        mcfg = dataclasses.replace(mcfg, field=mcfg.field.with_midpoints())
+    # full run: preset version 2 also encodes each segment's midpoint
+    # (FieldConfig.midpoints, the best input of bench/ablation_accuracy.py: normal error
+    # 5.3 -> 4.4 deg, distance 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the
+    # exact mesh)
+    mcfg = preset("proposed", version=1 if args.quick else 2, resolution=R)
     model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0
     print(f"scene {args.scene!r}: {mesh.n_faces} triangles -> {model.voxels.n_occupied} voxels "

@@ -353,7 +353,7 @@ def _cmd_train(args) -> int:
     overrides = {"resolution": args.resolution}
     if args.K is not None:
         overrides["segments_per_query"] = args.K
-    cfg = preset(args.preset, **overrides)
+    cfg = preset(args.preset, version=args.preset_version, **overrides)
     model = Model(mesh, deformation, cfg, queue=q, seed=args.seed)
     tfields = {f.name for f in dataclasses.fields(TrainConfig)}
     tkw = {"steps": args.steps, "seed": args.seed, "progress": not args.no_progress}
@@ -556,6 +556,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"deformation family: {'|'.join(CLI_DEFORMATIONS)}")
     t.add_argument("--preset", default="proposed",
                    help="lsnif-static | deformed-baseline | proposed")
+    t.add_argument("--preset-version", type=int, choices=(1, 2), default=1,
+                   help="1 (default): the preset as always; 2: also encode each segment's "
+                        "midpoint (more accurate, ~1.1x the query time)")
     t.add_argument("--steps", type=_positive_int, default=2000)
     t.add_argument("--resolution", "-R", type=_positive_int, default=32)
     t.add_argument("--seed", type=_nonneg_int, default=0)

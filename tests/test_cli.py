@@ -197,3 +197,23 @@ def test_pyopencl_ctx_is_honoured():
     assert bad.returncode == 2, bad.stderr
     assert bad.stderr.startswith("nif-cl: error: PYOPENCL_CTX='57:0'")
     assert bad.stderr.strip().count("\n") == 0 and "Traceback" not in bad.stderr
+
+
+def test_train_preset_version_2_has_midpoints(tmp_path):
+    """``--preset-version 2``: the trained model's field encodes segment midpoints; the
+    default (version 1) does not (the `trained` fixture's file)."""
+    from nif_cl.model.model import Model
+
+    out = tmp_path / "v2.nif"
+    rc = cli.main(["train", "--mesh", "default", "--deformation", "twist", "--preset", "proposed",
+                   "--preset-version", "2", "--steps", "3", "--resolution", str(R),
+                   "--batch-size", "256", "--no-progress", "--validate-every", "0",
+                   "--out", str(out)])
+    assert rc == 0
+    assert Model.load(out).field.config.midpoints
+
+
+def test_default_preset_version_has_no_midpoints(trained):
+    from nif_cl.model.model import Model
+
+    assert not Model.load(trained[1]).field.config.midpoints

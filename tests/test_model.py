@@ -3,6 +3,7 @@ windows, reconstruction, normals, chunking, rays that start inside the grid) dri
 exact oracle in place of the network, occluded vs trace, bad input, sizes, and the model
 file (bit-identical round trip, truncated / flipped / wrong-version files).  Seeded; R = 16
 on the bundled default scene; a few seconds."""
+import dataclasses
 import json
 import struct
 
@@ -248,6 +249,17 @@ def test_presets_and_config_round_trip():
         f = c.resolved_field(4)
         assert (f.n_points, f.n_flags, f.n_materials) == (6, 3, 4)
         assert f.resolved_network().n_in == 6 * f.encoding.n_features_per_point + 3
+    # version 2: the same preset with segment midpoints (version 1, the default, without)
+    for name in PRESETS:
+        v1, v2 = preset(name, resolution=24, segments_per_query=3), preset(name, 2, resolution=24,
+                                                                           segments_per_query=3)
+        assert not v1.field.midpoints and v2.field.midpoints and preset(name) == preset(name, 1)
+        assert dataclasses.replace(v2, field=v2.field.with_midpoints(False)) == v1
+        assert ModelConfig.from_json(v2.to_json()) == v2
+        f = v2.resolved_field(4)
+        assert f.midpoints and f.resolved_network().n_in == 9 * f.encoding.n_features_per_point + 3
+    with pytest.raises(ValueError, match="unknown preset version"):
+        preset("proposed", version=3)
     with pytest.raises(ValueError, match="unknown preset"):
         preset("nope")
     with pytest.raises(ValueError, match="unknown ModelConfig"):

@@ -29,7 +29,7 @@ from ..nn.loss import LossConfig
 from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
-__all__ = ["PRESETS", "ModelConfig", "preset"]
+__all__ = ["PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset"]
 
 PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
 
@@ -125,10 +125,24 @@ class ModelConfig(Config):
         return f
 
 
-def preset(name: str, **overrides) -> ModelConfig:
-    """The named preset (module docstring) with ``overrides`` (ModelConfig fields) applied."""
+#: preset versions: 1 the paper's inputs (2 points a segment); 2 also each segment's midpoint
+#: (``FieldConfig.midpoints``; docs/design.md §9, §15)
+PRESET_VERSIONS = (1, 2)
+
+
+def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
+    """The named preset (module docstring) with ``overrides`` (ModelConfig fields) applied.
+
+    ``version`` (:data:`PRESET_VERSIONS`): 1 (default) the preset as it always was, so old
+    tables regenerate; 2 the same with segment midpoints as inputs
+    (``FieldConfig.midpoints``: on the default scene at the quickstart budget normal error
+    5.3° → 4.4°, distance 0.128 → 0.100 voxel, false misses 0.71 → 0.57 %, ~1.1× the query
+    time; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    if isinstance(version, bool) or version not in PRESET_VERSIONS:
+        raise ValueError(f"unknown preset version {version!r}; versions: "
+                         f"{', '.join(map(str, PRESET_VERSIONS))}")
     if name == "proposed":
         base = ModelConfig(field=FieldConfig(), distance_space="rest", normal_space="rest",
                            static_pose=False, preset=name)
@@ -143,4 +157,6 @@ def preset(name: str, **overrides) -> ModelConfig:
     bad = sorted(set(overrides) - {f.name for f in dataclasses.fields(ModelConfig)})
     if bad:
         raise ValueError(f"unknown ModelConfig field(s) {bad} in preset overrides")
+    if version == 2:
+        base = dataclasses.replace(base, field=base.field.with_midpoints())
     return dataclasses.replace(base, **overrides)
