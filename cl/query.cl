@@ -32,6 +32,13 @@
  * QUERY_FORCE_FLOAT to take the float path on any device (tests).
  *
  * Network output columns (cl/mlp.cl): 0 p(hit), 1 distance, 2-4 normal, 5-7 albedo.
+ *
+ * QUERY_PARITY (K = 1): the run-parity rule of nif_cl.rt.parity.  query_advance also writes
+ * each window's w_pin / w_pout (the labels of the empty rest cells across its segment's
+ * entry / exit face, -1 for none; `labels` the (R,R,R) uchar cell labels 0 exterior,
+ * 1 interior, 2 occupied); query_decide keeps per ray the run's label (pr_lab) and its best
+ * candidate below the threshold (pr_best, cand_*), and decides the ray with it at a run end
+ * whose label differs from the run's.
  */
 #include "hexahedron.h"
 
@@ -46,6 +53,12 @@
 #endif
 #ifndef QUERY_NORMAL_REST
 #define QUERY_NORMAL_REST 1    /* 1: normal_space "rest" (J^-T), 0: "deformed" */
+#endif
+#ifndef QUERY_PARITY
+#define QUERY_PARITY 0         /* 1: the run-parity rule (nif_cl.rt.parity; K = 1 only) */
+#endif
+#if QUERY_PARITY && QUERY_K != 1
+#error "the parity rule needs K = 1 windows"
 #endif
 
 #if defined(TRAV_HAVE_FP64) && !defined(QUERY_FORCE_FLOAT)
@@ -65,10 +78,15 @@ typedef float real;
 __kernel void query_init(const int n, __global int *rows, __global const float *tmins,
                          __global int *st_i, __global float *st_f,
                          __global uchar *o_hit, __global real *o_t, __global real *o_normal,
-                         __global float *o_albedo, __global int *o_material)
+                         __global float *o_albedo, __global int *o_material,
+                         __global int *pr_lab, __global float *pr_best)
 {
     const int i = get_global_id(0);
     if (i >= n) return;
+#if QUERY_PARITY
+    pr_lab[i] = -1;
+    pr_best[i] = -1.0f;
+#endif
     rows[i] = i;
     st_i[5 * i] = 0;
     st_i[5 * i + 1] = -1;
@@ -98,7 +116,9 @@ __kernel void query_advance(const int m, __global const int *rows,
                             __global int *w_voxel, __global float *w_t0, __global float *w_t1,
                             __global float *w_r0, __global float *w_r1, __global int *w_n,
                             __global float *points, __global uchar *point_valid,
-                            __global uchar *flags, volatile __global int *counters)
+                            __global uchar *flags, volatile __global int *counters,
+                            __global const uchar *labels, __global int *w_pin,
+                            __global int *w_pout)
 {
     const int i = get_global_id(0);
     if (i >= m) return;
@@ -144,6 +164,26 @@ __kernel void query_advance(const int m, __global const int *rows,
     const int j = atomic_inc(&counters[1]);
     w_ray[j] = ray;
     w_n[j] = nv;
+#if QUERY_PARITY
+    {
+        /* labels of the empty cells across the segment's entry / exit faces (rt.parity) */
+        const int4 c = TRAV_LD4I(sg[0].voxel, occ);
+        const int tri[2] = {sg[0].entry, sg[0].exit};
+        int lb[2];
+        for (int e = 0; e < 2; ++e) {
+            lb[e] = -1;
+            if (tri[e] < 0) continue;
+            const int f = tri[e] >> 1, ax = f >> 1, step = (f & 1) ? 1 : -1;
+            int q[3] = {c.x, c.y, c.z};
+            q[ax] += step;
+            if (q[ax] < 0 || q[ax] >= R) { lb[e] = 0; continue; }   /* outside: exterior */
+            const int v = labels[((size_t)q[0] * R + q[1]) * R + q[2]];
+            lb[e] = v == 2 ? -1 : v;
+        }
+        w_pin[j] = lb[0];
+        w_pout[j] = lb[1];
+    }
+#endif
     const size_t wb = (size_t)j * QUERY_K;
     for (int k = 0; k < QUERY_K; ++k) {
         const int got = k < nv;
@@ -191,32 +231,17 @@ inline real q_chord(__global const float *w_r0, __global const float *w_r1, cons
     return REAL_SQRT(dx * dx + dy * dy + dz * dz);
 }
 
-__kernel void query_decide(const int m, __global const int *w_ray, __global int *next_rows,
-                           volatile __global int *counters, __global const int *nonfinite,
-                           __global const int *st_i,
-                           __global const int *w_voxel, __global const float *w_t0,
-                           __global const float *w_t1, __global const float *w_r0,
-                           __global const float *w_r1, __global const int *w_n,
-                           __global const float *net, const int net_stride,
-                           __global const int *net_material,
-                           __global const real *net_real, const int use_real,
-                           __global const real *tmins, __global const real *tmaxs,
-                           const int shade, const int R,
-                           __global const float *corners, __global const int *occ,
-                           __global uchar *o_hit, __global real *o_t, __global real *o_normal,
-                           __global float *o_albedo, __global int *o_material)
+/* Rebuild window row i's hit (nif_cl.windows.Windows.reconstruct, then with `shade` the
+ * deformed normal): *t_out and n_out; returns 1 when tmin < t < tmax. */
+inline int q_rebuild(const int i, const int ray, const int nv, __global const float *z,
+                     __global const real *net_real, const int use_real,
+                     __global const int *w_voxel, __global const float *w_t0,
+                     __global const float *w_t1, __global const float *w_r0,
+                     __global const float *w_r1, __global const real *tmins,
+                     __global const real *tmaxs, const int shade, const int R,
+                     __global const float *corners, __global const int *occ,
+                     real *t_out, real n_out[3])
 {
-    const int i = get_global_id(0);
-    if (i == 0) atomic_add(&counters[3], nonfinite[0]);
-    if (i >= m) return;
-    const int ray = w_ray[i];
-    const int nv = w_n[i];
-    __global const float *z = net + (size_t)i * (size_t)net_stride;
-    if (!(z[0] > QUERY_HIT_THRESHOLD)) {
-        if (st_i[5 * ray] != 2) next_rows[atomic_inc(&counters[0])] = ray;
-        return;
-    }
-    /* decided: rebuild the hit (nif_cl.windows.Windows.reconstruct) */
     const size_t wb = (size_t)i * QUERY_K;
     /* a host network's (test oracle's) distance and normal may be float64: net_real */
     real D = use_real ? net_real[4 * i] : (real)z[1];
@@ -265,10 +290,9 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
         t = tk;
     }
 #endif
-    if (!(t > tmins[ray] && t < tmaxs[ray])) return;   /* a hit past tmax (or before tmin) */
-    o_hit[ray] = 1;
-    o_t[ray] = t;
-    if (!shade) return;
+    *t_out = t;
+    if (!(t > tmins[ray] && t < tmaxs[ray])) return 0;   /* a hit past tmax (or before tmin) */
+    if (!shade) return 1;
     const size_t wk = wb + (size_t)k;
     real n0 = use_real ? net_real[4 * i + 1] : (real)z[2];
     real n1 = use_real ? net_real[4 * i + 2] : (real)z[3];
@@ -318,11 +342,92 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
     const real nn = REAL_SQRT(n0 * n0 + n1 * n1 + n2 * n2);
     if (nn > (real)0) { n0 = n0 / nn; n1 = n1 / nn; n2 = n2 / nn; }
     else { n0 = 0; n1 = 0; n2 = 0; }
-    o_normal[3 * ray] = n0;
-    o_normal[3 * ray + 1] = n1;
-    o_normal[3 * ray + 2] = n2;
-    o_albedo[3 * ray] = z[5];
-    o_albedo[3 * ray + 1] = z[6];
-    o_albedo[3 * ray + 2] = z[7];
-    o_material[ray] = net_material[i];
+    n_out[0] = n0;
+    n_out[1] = n1;
+    n_out[2] = n2;
+    return 1;
+}
+
+__kernel void query_decide(const int m, __global const int *w_ray, __global int *next_rows,
+                           volatile __global int *counters, __global const int *nonfinite,
+                           __global const int *st_i,
+                           __global const int *w_voxel, __global const float *w_t0,
+                           __global const float *w_t1, __global const float *w_r0,
+                           __global const float *w_r1, __global const int *w_n,
+                           __global const float *net, const int net_stride,
+                           __global const int *net_material,
+                           __global const real *net_real, const int use_real,
+                           __global const real *tmins, __global const real *tmaxs,
+                           const int shade, const int R,
+                           __global const float *corners, __global const int *occ,
+                           __global uchar *o_hit, __global real *o_t, __global real *o_normal,
+                           __global float *o_albedo, __global int *o_material,
+                           __global const int *w_pin, __global const int *w_pout,
+                           __global int *pr_lab, __global float *pr_best,
+                           __global real *cand_t, __global real *cand_n,
+                           __global float *cand_alb, __global int *cand_mat)
+{
+    const int i = get_global_id(0);
+    if (i == 0) atomic_add(&counters[3], nonfinite[0]);
+    if (i >= m) return;
+    const int ray = w_ray[i];
+    const int nv = w_n[i];
+    __global const float *z = net + (size_t)i * (size_t)net_stride;
+    real t, nrm[3] = {0, 0, 0};
+    if (z[0] > QUERY_HIT_THRESHOLD) {
+        /* decided; a hit past tmax (or before tmin) leaves the ray a miss */
+        if (!q_rebuild(i, ray, nv, z, net_real, use_real, w_voxel, w_t0, w_t1, w_r0, w_r1,
+                       tmins, tmaxs, shade, R, corners, occ, &t, nrm))
+            return;
+        o_hit[ray] = 1;
+        o_t[ray] = t;
+        if (!shade) return;
+        o_normal[3 * ray] = nrm[0];
+        o_normal[3 * ray + 1] = nrm[1];
+        o_normal[3 * ray + 2] = nrm[2];
+        o_albedo[3 * ray] = z[5];
+        o_albedo[3 * ray + 1] = z[6];
+        o_albedo[3 * ray + 2] = z[7];
+        o_material[ray] = net_material[i];
+        return;
+    }
+#if QUERY_PARITY
+    {
+        const int pin = w_pin[i], pout = w_pout[i];
+        if (pin >= 0) { pr_lab[ray] = pin; pr_best[ray] = -1.0f; }
+        if (z[0] > pr_best[ray] &&
+            q_rebuild(i, ray, nv, z, net_real, use_real, w_voxel, w_t0, w_t1, w_r0, w_r1,
+                      tmins, tmaxs, shade, R, corners, occ, &t, nrm)) {
+            pr_best[ray] = z[0];
+            cand_t[ray] = t;
+            if (shade) {
+                cand_n[3 * ray] = nrm[0];
+                cand_n[3 * ray + 1] = nrm[1];
+                cand_n[3 * ray + 2] = nrm[2];
+                cand_alb[3 * ray] = z[5];
+                cand_alb[3 * ray + 1] = z[6];
+                cand_alb[3 * ray + 2] = z[7];
+                cand_mat[ray] = net_material[i];
+            }
+        }
+        if (pout >= 0) {
+            const int L = pr_lab[ray];
+            if (L >= 0 && L != pout && pr_best[ray] >= 0.0f) {
+                /* the run crossed between exterior and interior: decided by its candidate */
+                o_hit[ray] = 1;
+                o_t[ray] = cand_t[ray];
+                if (shade) {
+                    for (int a = 0; a < 3; ++a) {
+                        o_normal[3 * ray + a] = cand_n[3 * ray + a];
+                        o_albedo[3 * ray + a] = cand_alb[3 * ray + a];
+                    }
+                    o_material[ray] = cand_mat[ray];
+                }
+                return;
+            }
+            pr_lab[ray] = -1;
+        }
+    }
+#endif
+    if (st_i[5 * ray] != 2) next_rows[atomic_inc(&counters[0])] = ray;
 }

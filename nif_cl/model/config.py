@@ -58,6 +58,11 @@ class ModelConfig(Config):
                          (default 0.5; compared in float32), in :meth:`Model.intersect`,
                          ``occluded`` and everything built on them.  Model files without it
                          (written before it existed) load with 0.5.
+    parity_rule:         the run-parity hit rule (:mod:`nif_cl.rt.parity`; K = 1 only): a
+                         ray that passes from an exterior empty rest cell into an interior one
+                         (or back) through occupied voxels is decided in them by their best
+                         window even below the threshold (default False; files without it
+                         load with False).
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``field`` nests as the
     FieldConfig's dict).
@@ -72,6 +77,7 @@ class ModelConfig(Config):
     preset: str | None = None
     max_segments: int = 32
     hit_threshold: float = 0.5
+    parity_rule: bool = False
 
     def __post_init__(self):
         if not _is_int(self.resolution) or not 3 <= int(self.resolution) <= 1024:
@@ -104,6 +110,13 @@ class ModelConfig(Config):
             raise ValueError(f"ModelConfig.hit_threshold must be a number in (0, 1), got "
                              f"{self.hit_threshold!r}")
         object.__setattr__(self, "hit_threshold", float(self.hit_threshold))
+        if not isinstance(self.parity_rule, (bool, np.bool_)):
+            raise ValueError(f"ModelConfig.parity_rule must be True or False, got "
+                             f"{self.parity_rule!r}")
+        object.__setattr__(self, "parity_rule", bool(self.parity_rule))
+        if self.parity_rule and int(self.segments_per_query) != 1:
+            raise ValueError(f"ModelConfig.parity_rule needs segments_per_query = 1, got "
+                             f"{self.segments_per_query}")
         if self.preset is not None and self.preset not in PRESETS:
             raise ValueError(f"ModelConfig.preset must be one of {PRESETS} or None, got "
                              f"{self.preset!r}")

@@ -354,9 +354,10 @@ class Model:
         e = self._engine
         cfg = self.config
         if e is None or e.traverser is not tr or e.field is not self.field or \
-                e.hit_threshold != float(np.float32(cfg.hit_threshold)):
+                e.hit_threshold != float(np.float32(cfg.hit_threshold)) or \
+                e.parity != cfg.parity_rule:
             e = QueryEngine(tr, self.field, self.K, cfg.distance_space, cfg.normal_space,
-                            hit_threshold=cfg.hit_threshold)
+                            hit_threshold=cfg.hit_threshold, parity=cfg.parity_rule)
             self._engine = e
         return e
 

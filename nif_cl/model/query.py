@@ -80,7 +80,8 @@ class QueryEngine:
     MAX_CHUNK = 1 << 18
 
     def __init__(self, traverser, field, K, distance_space="rest", normal_space="rest", *,
-                 chunk=None, local_size=64, force_float=False, hit_threshold=0.5):
+                 chunk=None, local_size=64, force_float=False, hit_threshold=0.5,
+                 parity=False):
         if isinstance(hit_threshold, bool) or not isinstance(hit_threshold, (int, float)) or \
                 not 0.0 < float(hit_threshold) < 1.0:
             raise ValueError(f"hit_threshold must be a number in (0, 1), got {hit_threshold!r}")
@@ -95,10 +96,16 @@ class QueryEngine:
         if chunk is not None and (isinstance(chunk, bool) or
                                   not isinstance(chunk, (int, np.integer)) or chunk < 1):
             raise ValueError(f"chunk must be a positive integer or None, got {chunk!r}")
+        if not isinstance(parity, (bool, np.bool_)):
+            raise ValueError(f"parity must be True or False, got {parity!r}")
+        if parity and int(K) != 1:
+            raise ValueError(f"the parity rule needs K = 1 windows, got K = {K}")
         self.traverser = traverser
         self.field = field
         self.queue = q = traverser.queue
         self.K = int(K)
+        #: the run-parity rule (nif_cl.rt.parity) is on
+        self.parity = bool(parity)
         self.distance_space = distance_space
         self.normal_space = normal_space
         info = runtime.device_info(q)
@@ -113,6 +120,13 @@ class QueryEngine:
             defines["QUERY_HIT_THRESHOLD"] = self.hit_threshold
         if force_float:
             defines["QUERY_FORCE_FLOAT"] = 1
+        self._labels = None
+        if self.parity:
+            defines["QUERY_PARITY"] = 1
+            from ..rt.parity import cell_labels
+
+            lab = cell_labels(traverser.voxels.occupancy)
+            self._labels = cla.to_device(q, np.ascontiguousarray(lab.ravel(), np.uint8))
         prg = runtime.build_program(q, "query.cl", defines)
         # one work-group size for the three kernels: local_size clamped to all their limits
         names = ("query_init", "query_advance", "query_decide")
@@ -142,8 +156,9 @@ class QueryEngine:
         n_in = int(self.field.n_in) if self._device_net else 1
         n_out = self._n_out()
         net_real = 0 if self._device_net else 4 * rb
+        par = (4 + 4 + rb + 3 * rb + 12 + 4 + 8) if self.parity else 0
         return (24 + 8 + 2 * rb + 8 + 40 + 4 + K * 36 + 4 + K * 24 + K * 3
-                + 4 * n_in + 4 * n_out + 4 + net_real + 1 + rb + 3 * rb + 12 + 4)
+                + 4 * n_in + 4 * n_out + 4 + net_real + 1 + rb + 3 * rb + 12 + 4 + par)
 
     def default_chunk(self) -> int:
         """Rays per wavefront by default: ``POOL_BYTES // row_bytes()`` (at least 4096), at
@@ -180,6 +195,14 @@ class QueryEngine:
             "hit": mk(cap, np.uint8), "t": mk(cap, R), "normal": mk(3 * cap, R),
             "albedo": mk(3 * cap, np.float32), "material": mk(cap, np.int32),
         }
+        pc = cap if self.parity else 1     # the parity rule's state (nif_cl.rt.parity)
+        self._b.update({
+            "w_pin": mk(pc, np.int32), "w_pout": mk(pc, np.int32),
+            "pr_lab": mk(pc, np.int32), "pr_best": mk(pc, np.float32),
+            "cand_t": mk(pc, R), "cand_n": mk(3 * pc, R),
+            "cand_alb": mk(3 * pc, np.float32), "cand_mat": mk(pc, np.int32)})
+        if self._labels is None:
+            self._b["labels"] = mk(1, np.uint8)
         self._cap = cap
         self.n_allocations += 1
         return self._b
@@ -244,7 +267,9 @@ class QueryEngine:
         cl.enqueue_fill_buffer(q, b["counters"].data, np.int32(0), 0, 16)
         self._k_init(q, n, np.int32(n), b["rows"].data, b["tmin32"].data,
                      b["st_i"].data, b["st_f"].data, b["hit"].data, b["t"].data,
-                     b["normal"].data, b["albedo"].data, b["material"].data)
+                     b["normal"].data, b["albedo"].data, b["material"].data,
+                     b["pr_lab"].data, b["pr_best"].data)
+        labels = (self._labels if self._labels is not None else b["labels"]).data
         rows, nxt = b["rows"], b["rows2"]
         N, Rres = tr.n_occupied, tr.resolution
         f = self.field
@@ -261,7 +286,7 @@ class QueryEngine:
                         b["st_f"].data, b["w_ray"].data, b["w_voxel"].data, b["w_t0"].data,
                         b["w_t1"].data, b["w_r0"].data, b["w_r1"].data, b["w_n"].data,
                         b["points"].data, b["point_valid"].data, b["flags"].data,
-                        b["counters"].data)
+                        b["counters"].data, labels, b["w_pin"].data, b["w_pout"].data)
             cl.enqueue_copy(q, cnt, b["counters"].data, is_blocking=True)
             st["iterations"] += 1
             w = int(cnt[1])          # window rows: the rays that have a next window
@@ -289,7 +314,10 @@ class QueryEngine:
                         np.int32(0 if self._device_net else 1), b["tmin"].data, b["tmax"].data,
                         np.int32(1 if shade else 0), np.int32(Rres), tr._d_corners.data,
                         tr._d_occ.data, b["hit"].data, b["t"].data, b["normal"].data,
-                        b["albedo"].data, b["material"].data)
+                        b["albedo"].data, b["material"].data, b["w_pin"].data,
+                        b["w_pout"].data, b["pr_lab"].data, b["pr_best"].data,
+                        b["cand_t"].data, b["cand_n"].data, b["cand_alb"].data,
+                        b["cand_mat"].data)
             cl.enqueue_copy(q, cnt, b["counters"].data, is_blocking=True)
             if profile:
                 st["advance_s"] += tb - ta
