@@ -180,8 +180,9 @@ def test_committed_model_file_dicts_come_back_exactly():
     assert "hit_threshold" not in hdr["config"]
     # FieldConfig.midpoints came later too: the old file loads with False (2 points a window)
     assert "midpoints" not in hdr["field_config"] and "midpoints" not in hdr["config"]["field"]
+    assert "parity_rule" not in hdr["config"]         # came later: loads with False
     assert ModelConfig.from_dict(hdr["config"]).to_dict() == {
-        **hdr["config"], "hit_threshold": 0.5,
+        **hdr["config"], "hit_threshold": 0.5, "parity_rule": False,
         "field": {**hdr["config"]["field"], "midpoints": False}}
     assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == {**hdr["field_config"],
                                                                     "midpoints": False}

@@ -444,3 +444,80 @@ def test_engine_with_midpoints(mesh):
     m2 = Model.from_bytes(m.to_bytes(), queue=m.queue)
     assert m2.field.config.midpoints
     _assert_same(a, m2.trace(o, d, theta, tmin=tmin), 0.0, "reloaded")
+
+
+class LowP:
+    """The field's answers with p(hit) scaled by 0.2 (below the threshold almost everywhere),
+    through the host API: the parity rule then decides most of the hits it can."""
+
+    def __init__(self, field):
+        self.field = field
+
+    def infer(self, points, valid=None, flags=None):
+        r = dict(self.field.infer(points, valid, flags))
+        r["hit_probability"] = (np.asarray(r["hit_probability"], np.float32)
+                                * np.float32(0.2))
+        return r
+
+
+def test_engine_parity_rule_equals_twin(mesh):
+    """ModelConfig.parity_rule (K = 1, 2 traversal slots: resumed rays): Model.trace /
+    occluded equal the float64 twin (reference.query.query_windows(parity=True)): hit,
+    albedo, material exactly, t and normals within 1e-12 (as without the rule), for the
+    device network and for a host oracle whose p(hit) is mostly below the threshold, where
+    the rule decides rays the threshold rule leaves as misses; off, the twin without the
+    rule is matched (the rule changes nothing else).  At R = 16 the default scene encloses
+    36 empty cells."""
+    require(None, "fp64")
+    from nif_cl.rt.parity import INTERIOR, cell_labels
+
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R, max_segments=2,
+                                           parity_rule=True), seed=2)
+    assert int((cell_labels(m.voxels.occupancy) == INTERIOR).sum()) == 36
+    p = m.field.get_params()
+    b = m.field.layout["encoding"]
+    p[b.offset:b.end] = np.random.default_rng(8).uniform(-3.0, 3.0, b.size)
+    m.field.set_params(p)
+    rng = np.random.default_rng(23)
+    theta = np.array([-1.5])
+    o, d, tmin = rays_for(m, theta, 3000, rng, mix=(0.3, 0.2, 0.5))
+    oo, dd, t0, t1 = m._rays(o, d, tmin, np.inf)
+
+    def twin(field, parity, shade=True):
+        tr = m.set_pose(theta)
+        return refq.query_windows(tr, field, 1, "rest", "rest", oo, dd, t0, t1, shade=shade,
+                                  parity=parity)
+
+    a = m.trace(o, d, theta, tmin=tmin)
+    _assert_same(a, twin(m.field, True), 1e-12, "parity")
+    assert np.array_equal(m.occluded(o, d, theta, tmin=tmin), a["hit"])
+    field = m.field
+    m.field = LowP(field)
+    try:
+        lo = m.trace(o, d, theta, tmin=tmin)
+        occ = m.occluded(o, d, theta, tmin=tmin)
+        m.config = m.config.__class__.from_dict({**m.config.to_dict(), "parity_rule": False})
+        lo_off = m.trace(o, d, theta, tmin=tmin)
+    finally:
+        m.field = field
+    ref_lo = twin(LowP(field), True)
+    _assert_same(lo, ref_lo, 1e-12, "parity, low p")
+    assert np.array_equal(occ, lo["hit"])
+    _assert_same(lo_off, twin(LowP(field), False), 1e-12, "no parity, low p")
+    fired = lo["hit"] & ~lo_off["hit"]
+    assert fired.sum() >= 20 and not (lo_off["hit"] & ~lo["hit"]).any()
+    # what the rule adds sits where the threshold rule said "miss"; the rest is untouched
+    same = lo_off["hit"]
+    assert np.array_equal(lo["t"][same], lo_off["t"][same])
+
+
+def test_parity_rule_needs_k1(mesh):
+    with pytest.raises(ValueError, match="parity_rule needs segments_per_query = 1"):
+        preset("proposed", resolution=R, segments_per_query=2, parity_rule=True)
+    m = Model(mesh, deform.Twist(), preset("proposed", resolution=R, segments_per_query=2))
+    with pytest.raises(ValueError, match="needs K = 1"):
+        QueryEngine(m.traverser(), m.field, 2, parity=True)
+    with pytest.raises(ValueError, match="parity must be True or False"):
+        QueryEngine(m.traverser(), m.field, 2, parity=1)
+    with pytest.raises(ValueError, match="parity_rule must be True or False"):
+        preset("proposed", parity_rule="yes")
