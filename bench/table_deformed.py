@@ -33,6 +33,7 @@ bunny/twist ones are shared with ``table_static.py``) ≈ 7 min after ``table_st
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -75,7 +76,9 @@ def parse_args(argv=None):
                         "over the run and 35 %% secondary rays (from "
                         "bench/ablation_accuracy.py; measured: not better here at 1000 steps, "
                         "bench/results/table_deformed_v2.json); v3 v1 with segment midpoints "
-                        "as inputs (FieldConfig.midpoints; bench/results/table_deformed_v3.json)."
+                        "as inputs (FieldConfig.midpoints) and the run-parity rule "
+                        "(ModelConfig.parity_rule), i.e. preset version 2 "
+                        "(bench/results/table_deformed_v3.json)."
                         " Other recipes than v1 write their triptychs to triptychs_<recipe>/")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
@@ -150,6 +153,9 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings)
+            if cfg["recipe"] == "v3" and model.K == 1:
+                # a query-time rule: the trained (cached) model is the same
+                model.config = dataclasses.replace(model.config, parity_rule=True)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]))
             row = {"family": fam_name, "scene": scene, "preset": pname,

@@ -254,6 +254,8 @@ def test_presets_and_config_round_trip():
         v1, v2 = preset(name, resolution=24, segments_per_query=3), preset(name, 2, resolution=24,
                                                                            segments_per_query=3)
         assert not v1.field.midpoints and v2.field.midpoints and preset(name) == preset(name, 1)
+        assert not v1.parity_rule and not v2.parity_rule          # K = 3 here: no parity rule
+        assert preset(name, 2).parity_rule and not preset(name, 2, parity_rule=False).parity_rule
         assert dataclasses.replace(v2, field=v2.field.with_midpoints(False)) == v1
         assert ModelConfig.from_json(v2.to_json()) == v2
         f = v2.resolved_field(4)

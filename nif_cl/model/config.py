@@ -138,8 +138,9 @@ class ModelConfig(Config):
         return f
 
 
-#: preset versions: 1 the paper's inputs (2 points a segment); 2 also each segment's midpoint
-#: (``FieldConfig.midpoints``; docs/design.md §9, §15)
+#: preset versions: 1 the paper's inputs (2 points a segment) and decision; 2 also each
+#: segment's midpoint (``FieldConfig.midpoints``) and, with K = 1, the run-parity rule
+#: (``ModelConfig.parity_rule``; docs/design.md §9, §13, §15)
 PRESET_VERSIONS = (1, 2)
 
 
@@ -150,7 +151,8 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     tables regenerate; 2 the same with segment midpoints as inputs
     (``FieldConfig.midpoints``: on the default scene at the quickstart budget normal error
     5.3° → 4.4°, distance 0.128 → 0.100 voxel, false misses 0.71 → 0.57 %, ~1.1× the query
-    time; README "Accuracy work")."""
+    time) and, where K = 1, the run-parity rule (``parity_rule``: on the twisted bunny false
+    misses 0.86 → 0.46 %, distance 0.21 → 0.15 voxel; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     if isinstance(version, bool) or version not in PRESET_VERSIONS:
@@ -172,4 +174,8 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
         raise ValueError(f"unknown ModelConfig field(s) {bad} in preset overrides")
     if version == 2:
         base = dataclasses.replace(base, field=base.field.with_midpoints())
+        if "parity_rule" not in overrides:
+            # the parity rule needs K = 1 windows: on wherever the overrides keep K = 1
+            base = dataclasses.replace(
+                base, parity_rule=int(overrides.get("segments_per_query", 1)) == 1)
     return dataclasses.replace(base, **overrides)
