@@ -58,6 +58,7 @@ Default size ≈ 9–10 min on 2 PoCL CPU cores when the table models are cached
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -112,9 +113,9 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--midpoints", action="store_true",
-                   help="the hard section's models encode segment midpoints "
-                        "(FieldConfig.midpoints; e.g. --sections hard --out "
-                        "bench/results/stability_mid.json)")
+                   help="the hard section's models are preset version 2: segment midpoints "
+                        "(FieldConfig.midpoints) and the run-parity rule (e.g. --sections hard "
+                        "--out bench/results/stability_mid.json)")
     p.add_argument("--out", default=None)
     for k, v in FULL.items():
         p.add_argument("--" + k.replace("_", "-"), type=type(v), default=None)
@@ -453,6 +454,12 @@ def section_hard(cfg, q):
         settings["midpoints"] = True
         out["settings"]["midpoints"] = True
 
+    def v2(model):
+        """--midpoints: preset version 2, so the parity rule too (query time, K = 1)."""
+        if cfg.get("midpoints") and model.K == 1:
+            model.config = dataclasses.replace(model.config, parity_rule=True)
+        return model
+
     def record(name, pname, rows, extra=None):
         m = mean_rows(rows)
         out["cases"].setdefault(name, {})[pname] = {**m, **(extra or {})}
@@ -472,6 +479,7 @@ def section_hard(cfg, q):
     for pname in [p for p in cfg["presets"] if p != "lsnif-static"]:
         model, summ = load_or_train(sheet, "sheet", "twist", pname, queue=q,
                                     use_cache=cfg["cache"], **sheet_set)
+        model = v2(model)
         refs = Refs(model, q)
         rows = []
         for th in held_out(model, cfg["hard_poses"], cfg["seed"] + 5):
@@ -490,6 +498,7 @@ def section_hard(cfg, q):
     for pname in cfg["presets"]:
         model, summ = load_or_train(teapot, "teapot", tp_case[0], pname, queue=q,
                                     use_cache=cfg["cache"], **settings)
+        model = v2(model)
         refs = Refs(model, q)
         rows_h, rows_b = [], []
         for th in held_out(model, cfg["hard_poses"], cfg["seed"] + 6):
@@ -507,6 +516,7 @@ def section_hard(cfg, q):
     for pname in cfg["presets"]:
         model, summ = load_or_train(bunny, "bunny", "twist", pname, queue=q,
                                     use_cache=cfg["cache"], **settings)
+        model = v2(model)
         refs = Refs(model, q)
         poses = held_out(model, cfg["hard_poses"], cfg["seed"] + 7)
         rows = {}
