@@ -348,6 +348,21 @@ inline int q_rebuild(const int i, const int ray, const int nv, __global const fl
     return 1;
 }
 
+/* A hit (or a candidate) into the per-ray arrays T, N, A, M: t, with `shade` the normal,
+ * the network's albedo (z[5..7]) and material. */
+inline void q_store(const int ray, const real t, const real nrm[3], __global const float *z,
+                    const int mat, const int shade, __global real *T, __global real *N,
+                    __global float *A, __global int *M)
+{
+    T[ray] = t;
+    if (!shade) return;
+    for (int a = 0; a < 3; ++a) {
+        N[3 * ray + a] = nrm[a];
+        A[3 * ray + a] = z[5 + a];
+    }
+    M[ray] = mat;
+}
+
 __kernel void query_decide(const int m, __global const int *w_ray, __global int *next_rows,
                            volatile __global int *counters, __global const int *nonfinite,
                            __global const int *st_i,
@@ -380,15 +395,7 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
                        tmins, tmaxs, shade, R, corners, occ, &t, nrm))
             return;
         o_hit[ray] = 1;
-        o_t[ray] = t;
-        if (!shade) return;
-        o_normal[3 * ray] = nrm[0];
-        o_normal[3 * ray + 1] = nrm[1];
-        o_normal[3 * ray + 2] = nrm[2];
-        o_albedo[3 * ray] = z[5];
-        o_albedo[3 * ray + 1] = z[6];
-        o_albedo[3 * ray + 2] = z[7];
-        o_material[ray] = net_material[i];
+        q_store(ray, t, nrm, z, net_material[i], shade, o_t, o_normal, o_albedo, o_material);
         return;
     }
 #if QUERY_PARITY
@@ -399,16 +406,7 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
             q_rebuild(i, ray, nv, z, net_real, use_real, w_voxel, w_t0, w_t1, w_r0, w_r1,
                       tmins, tmaxs, shade, R, corners, occ, &t, nrm)) {
             pr_best[ray] = z[0];
-            cand_t[ray] = t;
-            if (shade) {
-                cand_n[3 * ray] = nrm[0];
-                cand_n[3 * ray + 1] = nrm[1];
-                cand_n[3 * ray + 2] = nrm[2];
-                cand_alb[3 * ray] = z[5];
-                cand_alb[3 * ray + 1] = z[6];
-                cand_alb[3 * ray + 2] = z[7];
-                cand_mat[ray] = net_material[i];
-            }
+            q_store(ray, t, nrm, z, net_material[i], shade, cand_t, cand_n, cand_alb, cand_mat);
         }
         if (pout >= 0) {
             const int L = pr_lab[ray];
