@@ -35,6 +35,7 @@ convergence``) and then overtakes them, so 600 steps would compare a half-traine
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -72,6 +73,11 @@ def parse_args(argv=None):
     p.add_argument("--size", type=int, default=None, help="comparison image width=height")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-cache", action="store_true", help="retrain even if cached")
+    p.add_argument("--recipe", choices=("v1", "v3"), default="v1",
+                   help="v1 (default): the presets as always; v3: preset version 2 (segment "
+                        "midpoints + the run-parity rule), the models of table_deformed "
+                        "--recipe v3 (bench/results/table_static_v3.json, images in "
+                        "triptychs_v3/)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     cfg = dict(QUICK if a.quick else FULL)
@@ -83,7 +89,8 @@ def parse_args(argv=None):
     bad = sorted(set(cfg["presets"]) - set(PRESETS))
     if bad:
         p.error(f"unknown preset(s) {bad}; presets: {', '.join(PRESETS)}")
-    cfg.update(family=a.family, seed=a.seed, cache=not a.no_cache, quick=a.quick)
+    cfg.update(family=a.family, seed=a.seed, cache=not a.no_cache, quick=a.quick,
+               recipe=a.recipe)
     default_out = RESULTS / ("tmp/table_static_quick.json" if a.quick else "table_static.json")
     cfg["out"] = Path(a.out) if a.out else default_out
     return cfg
@@ -109,7 +116,10 @@ def main(argv=None) -> int:
     static = np.asarray(static, np.float64)[None, :]
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    tdir = cfg["out"].parent / "triptychs"
+    if cfg["recipe"] == "v3":
+        settings["midpoints"] = True
+    tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
+                                f"triptychs_{cfg['recipe']}")
     rows, entries = [], []
     for scene in cfg["scenes"]:
         raw = data.load(scene)
@@ -118,6 +128,8 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings)
+            if cfg["recipe"] == "v3" and model.K == 1:
+                model.config = dataclasses.replace(model.config, parity_rule=True)
             res = ev.evaluate(model, poses=static, n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]), per_pose=False)
             row = {"scene": scene, "preset": pname, **pick(res["vs_exact"])}
