@@ -70,7 +70,7 @@ def parse_args(argv=None):
     p.add_argument("--rays", type=int, default=None, help="rays per held-out pose")
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--recipe", choices=("v1", "v2", "v3"), default="v1",
+    p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4"), default="v1",
                    help="training recipe for every preset: v1 (default) the constant rate and "
                         "default ray mix of the earlier tables; v2 a cosine learning-rate decay "
                         "over the run and 35 %% secondary rays (from "
@@ -78,7 +78,9 @@ def parse_args(argv=None):
                         "bench/results/table_deformed_v2.json); v3 v1 with segment midpoints "
                         "as inputs (FieldConfig.midpoints) and the run-parity rule "
                         "(ModelConfig.parity_rule), i.e. preset version 2 "
-                        "(bench/results/table_deformed_v3.json)."
+                        "(bench/results/table_deformed_v3.json); v4 v2's training (cosine + "
+                        "mix) with preset version 2, for --steps 2000, the quickstart's "
+                        "recipe and budget (bench/results/table_deformed_v4.json)."
                         " Other recipes than v1 write their triptychs to triptychs_<recipe>/")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
@@ -130,7 +132,7 @@ def main(argv=None) -> int:
     R = int(cfg["resolution"])
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    if cfg["recipe"] == "v2":
+    if cfg["recipe"] in ("v2", "v4"):
         from nif_cl.training.dataset import DatasetConfig
         from common import dataset_config
 
@@ -138,7 +140,7 @@ def main(argv=None) -> int:
         settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
             **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
             "interior_fraction": 0.2}))
-    if cfg["recipe"] == "v3":
+    if cfg["recipe"] in ("v3", "v4"):
         settings.update(midpoints=True)
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
                                 f"triptychs_{cfg['recipe']}")
@@ -153,7 +155,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings)
-            if cfg["recipe"] == "v3" and model.K == 1:
+            if cfg["recipe"] in ("v3", "v4") and model.K == 1:
                 # a query-time rule: the trained (cached) model is the same
                 model.config = dataclasses.replace(model.config, parity_rule=True)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
