@@ -146,6 +146,16 @@ def model_cache_path(scene, family_name, preset_name, **settings) -> Path:
     return MODEL_CACHE / f"{scene}_{family_name}_{preset_name}_{h}.nif"
 
 
+def with_parity_rule(model):
+    """``model`` with the run-parity rule on (``ModelConfig.parity_rule``) where its K allows
+    (K = 1): a query-time rule, so a cached trained model serves preset version 2 as is."""
+    import dataclasses
+
+    if model.K == 1:
+        model.config = dataclasses.replace(model.config, parity_rule=True)
+    return model
+
+
 def load_or_train(raw_mesh, scene, family_name, preset_name, *, queue=None, use_cache=True,
                   save=True, **settings):
     """A trained model from the cache (``out/bench_models``) when one with exactly these

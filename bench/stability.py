@@ -58,7 +58,6 @@ Default size ≈ 9–10 min on 2 PoCL CPU cores when the table models are cached
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -71,7 +70,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from common import (RESULTS, device_header, load_or_train, make_family,  # noqa: E402
-                    markdown_table, pick, pyplot, save_figure, write_json)
+                    markdown_table, pick, pyplot, save_figure, with_parity_rule, write_json)
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.geometry import deform  # noqa: E402
@@ -456,9 +455,7 @@ def section_hard(cfg, q):
 
     def v2(model):
         """--midpoints: preset version 2, so the parity rule too (query time, K = 1)."""
-        if cfg.get("midpoints") and model.K == 1:
-            model.config = dataclasses.replace(model.config, parity_rule=True)
-        return model
+        return with_parity_rule(model) if cfg.get("midpoints") else model
 
     def record(name, pname, rows, extra=None):
         m = mean_rows(rows)

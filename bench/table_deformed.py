@@ -33,7 +33,6 @@ bunny/twist ones are shared with ``table_static.py``) ≈ 7 min after ``table_st
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -45,7 +44,7 @@ sys.path.insert(0, str(HERE))
 
 from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_header,  # noqa: E402
                     grouped_bars, load_or_train, make_family, markdown_table, panels, pick,
-                    write_columns, write_json)
+                    with_parity_rule, write_columns, write_json)
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
@@ -155,9 +154,8 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings)
-            if cfg["recipe"] in ("v3", "v4") and model.K == 1:
-                # a query-time rule: the trained (cached) model is the same
-                model.config = dataclasses.replace(model.config, parity_rule=True)
+            if cfg["recipe"] in ("v3", "v4"):
+                with_parity_rule(model)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]))
             row = {"family": fam_name, "scene": scene, "preset": pname,

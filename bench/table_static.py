@@ -35,7 +35,6 @@ convergence``) and then overtakes them, so 600 steps would compare a half-traine
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -47,7 +46,7 @@ sys.path.insert(0, str(HERE))
 
 from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_header,  # noqa: E402
                     grouped_bars, load_or_train, make_family, markdown_table, panels, pick,
-                    write_columns, write_json)
+                    with_parity_rule, write_columns, write_json)
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
@@ -128,8 +127,8 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings)
-            if cfg["recipe"] == "v3" and model.K == 1:
-                model.config = dataclasses.replace(model.config, parity_rule=True)
+            if cfg["recipe"] == "v3":
+                with_parity_rule(model)
             res = ev.evaluate(model, poses=static, n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]), per_pose=False)
             row = {"scene": scene, "preset": pname, **pick(res["vs_exact"])}

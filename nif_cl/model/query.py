@@ -62,7 +62,8 @@ class QueryEngine:
     """Device-resident queries of one traverser (voxels + pose) and one field.
 
     ``QueryEngine(traverser, field, K, distance_space="rest", normal_space="rest",
-    chunk=None, local_size=64, force_float=False)``: ``traverser`` a
+    chunk=None, local_size=64, force_float=False, hit_threshold=0.5, parity=False)``:
+    ``traverser`` a
     :class:`~nif_cl.rt.traverse.Traverser` with ONE pose set (its corners, BVH and topology are
     read at each :meth:`run`, so a new pose needs nothing here); ``field`` a
     :class:`~nif_cl.nn.field.NeuralField` on the traverser's queue (or any object with
@@ -70,7 +71,8 @@ class QueryEngine:
     outputs come back, for test oracles); ``K`` segments per window; ``chunk`` rays per
     wavefront (the pool's size; default :meth:`default_chunk`: as many as fit
     ``POOL_BYTES``, at most ``MAX_CHUNK``); ``force_float`` builds the float path on an fp64
-    device.
+    device; ``hit_threshold`` the p(hit) that decides a window (0.5); ``parity`` the run-parity
+    rule (:mod:`nif_cl.rt.parity`, K = 1 only; off by default).
     """
 
     #: default pool budget (bytes) and the largest default chunk: each iteration has a

@@ -576,11 +576,9 @@ class Encoding:
         if n == 0:
             return None
         self._check_count(n, m)
-        if self._dummy_u8 is None:
-            import pyopencl.array as cla
-            self._dummy_u8 = cla.zeros(self.queue, 1, np.uint8)
-        vb = valid.data if has_v else self._dummy_u8.data
-        ob = out_valid.data if has_v else self._dummy_u8.data
+        dummy = self._valid(None, n, p)[0].data
+        vb = valid.data if has_v else dummy
+        ob = out_valid.data if has_v else dummy
         return self._k_mid(self.queue, n * m, points.data, vb, np.int32(has_v), np.int32(n),
                            np.int32(p), out_points.data, ob, wait_for=wait_for)
 

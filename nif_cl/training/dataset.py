@@ -290,6 +290,13 @@ def _surface_points(n, pose_ids, deformation, th, mesh, rng, tri_sampler=None):
     return x, nd
 
 
+def _surface_points_unit(n, pose_ids, deformation, th, mesh, rng, tri_sampler=None):
+    """:func:`_surface_points` with the normals scaled to unit length."""
+    x, nd = _surface_points(n, pose_ids, deformation, th, mesh, rng, tri_sampler)
+    nd /= np.maximum(np.linalg.norm(nd, axis=1, keepdims=True), 1e-300)
+    return x, nd
+
+
 def sample_rays(kind_counts, pose_ids, deformation, thetas, bounds, mesh, resolution,
                 rng, config: DatasetConfig, tri_sampler=None):
     """Rays of the three kinds (module docstring).  ``kind_counts`` = (outside, secondary,
@@ -319,8 +326,7 @@ def sample_rays(kind_counts, pose_ids, deformation, thetas, bounds, mesh, resolu
             # grazing: the last n_gr outside-in rays pass a surface point near tangentially
             gs = slice(n_out - n_gr, n_out)
             pg = pose_ids[gs]
-            x, nd = _surface_points(n_gr, pg, deformation, th, mesh, rng, tri_sampler)
-            nd /= np.maximum(np.linalg.norm(nd, axis=1, keepdims=True), 1e-300)
+            x, nd = _surface_points_unit(n_gr, pg, deformation, th, mesh, rng, tri_sampler)
             tan = np.cross(nd, _unit_sphere(n_gr, rng))
             tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-300)
             a = np.radians(rng.uniform(0.0, config.grazing_max_deg, n_gr))[:, None]
@@ -349,8 +355,7 @@ def sample_rays(kind_counts, pose_ids, deformation, thetas, bounds, mesh, resolu
             # moved inward along its normal by up to inside_depth_voxels
             gs = slice(n - n_in, n)
             pg = pose_ids[gs]
-            x, nd = _surface_points(n_in, pg, deformation, th, mesh, rng, tri_sampler)
-            nd /= np.maximum(np.linalg.norm(nd, axis=1, keepdims=True), 1e-300)
+            x, nd = _surface_points_unit(n_in, pg, deformation, th, mesh, rng, tri_sampler)
             depth = rng.uniform(0.0, config.inside_depth_voxels / int(resolution), size=(n_in, 1))
             o[gs] = x - depth * nd
             d[gs] = _unit_sphere(n_in, rng)
