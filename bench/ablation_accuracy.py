@@ -41,6 +41,9 @@ Rows (``--rows``):
   (``TrainConfig.ema_decay`` 0.99).
 * ``mid``: the encoding also sees each segment's midpoint (``FieldConfig.midpoints``: 3
   points per window instead of 2, n_in 127 instead of 85).
+* ``alb2``, ``alb3``, ``alb4``: the albedo task's priority in the uncertainty weighting
+  (``LossConfig.task_priorities[3]``) 2, 3, 4 instead of 1: at the learned ``s_i`` its
+  weight is ``p / (2 L)``, and with ``p = 1`` the checker texture is not learned.
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -77,7 +80,8 @@ ROWS = ("baseline", "cosine", "K2", "grazing", "cosine+K2")
 EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+tangent", "cosine+tangent50", "cosine+grazing+inside",
               "cosine+grazing+hard", "cosine+grazing+hard25", "cosine+grazing+ema", "ema",
-              "cosine+grazing+mid", "cosine+mid")
+              "cosine+grazing+mid", "cosine+mid", "cosine+grazing+mid+alb2",
+              "cosine+grazing+mid+alb3", "cosine+grazing+mid+alb4")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -108,6 +112,12 @@ def row_configs(name, resolution, steps):
             tk["ema_decay"] = 0.99
         elif part == "mid":
             cfg = dataclasses.replace(cfg, field=cfg.field.with_midpoints())
+        elif part.startswith("alb") and part[3:].replace(".", "", 1).isdigit():
+            # albedo task priority (LossConfig.task_priorities[3]), e.g. alb4
+            pr = list(cfg.field.loss.task_priorities)
+            pr[3] = float(part[3:])
+            loss = dataclasses.replace(cfg.field.loss, task_priorities=tuple(pr))
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, loss=loss))
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

@@ -44,6 +44,31 @@
 #define LOSS_FIXED_W4 1.0f
 #endif
 
+/* task priorities p_i of the uncertainty weighting (LossConfig.task_priorities): the whole
+ * task term p_i (k_i exp(-s_i) L_i + s_i / 2) is scaled, so at the s_i optimum the task's
+ * effective weight is p_i / (2 L_i); 1 = the paper's loss */
+#ifndef LOSS_PRIO0
+#define LOSS_PRIO0 1.0f
+#endif
+#ifndef LOSS_PRIO1
+#define LOSS_PRIO1 1.0f
+#endif
+#ifndef LOSS_PRIO2
+#define LOSS_PRIO2 1.0f
+#endif
+#ifndef LOSS_PRIO3
+#define LOSS_PRIO3 1.0f
+#endif
+#ifndef LOSS_PRIO4
+#define LOSS_PRIO4 1.0f
+#endif
+
+inline float task_prio(const int i)
+{
+    return i == 0 ? LOSS_PRIO0 : i == 1 ? LOSS_PRIO1 : i == 2 ? LOSS_PRIO2
+         : i == 3 ? LOSS_PRIO3 : LOSS_PRIO4;
+}
+
 inline float fixed_w(const int i)
 {
     return i == 0 ? LOSS_FIXED_W0 : i == 1 ? LOSS_FIXED_W1 : i == 2 ? LOSS_FIXED_W2

@@ -31,6 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
+#: ``train --preset-version`` choices: nif_cl.model.config.PRESET_VERSIONS (spelled out so
+#: that building the parser imports no OpenCL; tests/test_cli.py checks they agree)
+CLI_PRESET_VERSIONS = (1, 2, 3)
+
 # CLI deformation names -> nif_cl.geometry.deform.FAMILIES keys (the family names are accepted too)
 DEFORMATION_ALIASES = {
     "twist": "twist", "bend": "bend", "taper": "taper", "stretch": "stretch",
@@ -556,9 +560,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"deformation family: {'|'.join(CLI_DEFORMATIONS)}")
     t.add_argument("--preset", default="proposed",
                    help="lsnif-static | deformed-baseline | proposed")
-    t.add_argument("--preset-version", type=int, choices=(1, 2), default=1,
+    t.add_argument("--preset-version", type=int, choices=CLI_PRESET_VERSIONS, default=1,
                    help="1 (default): the preset as always; 2: also encode each segment's "
-                        "midpoint (more accurate, ~1.1x the query time)")
+                        "midpoint (more accurate, ~1.1x the query time) and, with K = 1, "
+                        "the run-parity hit rule; 3: version 2 with the albedo task's "
+                        "priority raised (learns textures; normals somewhat less accurate)")
     t.add_argument("--steps", type=_positive_int, default=2000)
     t.add_argument("--resolution", "-R", type=_positive_int, default=32)
     t.add_argument("--seed", type=_nonneg_int, default=0)

@@ -213,6 +213,12 @@ def test_train_preset_version_2_has_midpoints(tmp_path):
     assert Model.load(out).field.config.midpoints
 
 
+def test_cli_preset_versions_are_the_presets():
+    from nif_cl.model.config import PRESET_VERSIONS
+
+    assert cli.CLI_PRESET_VERSIONS == PRESET_VERSIONS
+
+
 def test_default_preset_version_has_no_midpoints(trained):
     from nif_cl.model.model import Model
 

@@ -181,11 +181,16 @@ def test_committed_model_file_dicts_come_back_exactly():
     # FieldConfig.midpoints came later too: the old file loads with False (2 points a window)
     assert "midpoints" not in hdr["field_config"] and "midpoints" not in hdr["config"]["field"]
     assert "parity_rule" not in hdr["config"]         # came later: loads with False
+    # LossConfig.task_priorities came later as well: the old file loads with 1s (the paper's)
+    assert "task_priorities" not in hdr["field_config"]["loss"]
+    later_loss = {"task_priorities": [1.0] * 5}
     assert ModelConfig.from_dict(hdr["config"]).to_dict() == {
         **hdr["config"], "hit_threshold": 0.5, "parity_rule": False,
-        "field": {**hdr["config"]["field"], "midpoints": False}}
-    assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == {**hdr["field_config"],
-                                                                    "midpoints": False}
+        "field": {**hdr["config"]["field"], "midpoints": False,
+                  "loss": {**hdr["config"]["field"]["loss"], **later_loss}}}
+    assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == {
+        **hdr["field_config"], "midpoints": False,
+        "loss": {**hdr["field_config"]["loss"], **later_loss}}
     tc = hdr["training"]["train_config"]
     # DatasetConfig.grazing_* / inside_* came later too: defaults filled in
     later = {"grazing_fraction": 0.0, "grazing_max_deg": 10.0, "inside_fraction": 0.0,

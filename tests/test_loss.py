@@ -34,13 +34,15 @@ def test_config_defaults_json_and_switches():
     assert c.weighting == "uncertainty" and c.distance_loss == "auto"
     assert c.distance_eps == 1e-3 and c.normal_eps == 1e-6
     assert c.fixed_weights == (1.0,) * 5 and c.init_log_vars == (0.0,) * 5
+    assert c.task_priorities == (1.0,) * 5
     assert c.resolved_distance_loss("relu") == "log_mse"
     assert c.resolved_distance_loss("sigmoid") == "mse"
     assert LossConfig(distance_loss="mse").resolved_distance_loss("relu") == "mse"
     assert LossConfig.baseline().weighting == "fixed"
     for cfg in (c, LossConfig(weighting="fixed", distance_loss="log_mse", distance_eps=0.01,
                               normal_eps=1e-4, fixed_weights=(1, 2, 3, 4, 5),
-                              init_log_vars=0.5)):
+                              init_log_vars=0.5),
+                LossConfig(task_priorities=(1, 1, 1, 8, 1))):
         s = cfg.to_json()
         assert json.loads(s) == cfg.to_dict()
         assert LossConfig.from_json(s) == cfg
@@ -57,6 +59,8 @@ def test_config_defaults_json_and_switches():
     (dict(fixed_weights=(1, 1, -1, 1, 1)), "must be >= 0"),
     (dict(init_log_vars=(0, 0, 0, 0, float("inf"))), "must be finite"),
     (dict(fixed_weights=("a",) * 5), "must be a number"),
+    (dict(task_priorities=(1, 1, 1, 0, 1)), "task_priorities must be > 0"),
+    (dict(task_priorities=(1, 1, float("nan"), 1, 1)), "must be finite"),
 ])
 def test_bad_config_values_raise(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -136,8 +140,10 @@ def test_twin_loss_gradients_match_finite_differences(act, weighting, dl):
     rng = np.random.default_rng(100 + NET_SWITCHES.index((act, weighting, dl)))
     net_cfg = NetworkConfig(n_in=3, width=16, hidden_layers=1, n_materials=4,
                             distance_activation=act)
+    # task priorities other than 1 (only read by the uncertainty weighting)
     lcfg = LossConfig(weighting=weighting, distance_loss=dl,
-                      fixed_weights=(1.0, 0.5, 2.0, 1.5, 0.7))
+                      fixed_weights=(1.0, 0.5, 2.0, 1.5, 0.7),
+                      task_priorities=(1.0, 2.0, 0.5, 8.0, 1.5))
     n = 30
     z = rng.normal(size=(n, net_cfg.n_out))
     z[:, 1] = rng.uniform(0.05, 2.0, n) * np.where(rng.random(n) < 0.8, 1, -1)
@@ -163,6 +169,30 @@ def test_twin_loss_gradients_match_finite_differences(act, weighting, dl):
     if weighting == "fixed":
         assert np.all(res.d_log_vars == 0)
         np.testing.assert_allclose(res.total, (np.array(lcfg.fixed_weights) * res.L).sum())
+    else:
+        # each task's whole term is scaled by its priority (LossConfig.task_priorities)
+        p = np.array(lcfg.task_priorities)
+        np.testing.assert_allclose(res.terms, p * (rl.KIND * np.exp(-s) * res.L + 0.5 * s),
+                                   rtol=1e-12)
+
+
+def test_task_priorities_scale_the_weight_at_the_log_variance_optimum():
+    """With s_i at its optimum (dTotal/ds_i = 0) the effective weight of L_i is
+    p_i / (2 L_i): a priority multiplies it, where a constant on L_i alone would cancel."""
+    rng = np.random.default_rng(105)
+    net_cfg = NetworkConfig(n_in=3, width=16, hidden_layers=1, n_materials=4)
+    t, lab = _targets(rng, 40, 4)
+    z = rng.normal(size=(40, net_cfg.n_out))
+    z[:, 1] = rng.uniform(0.05, 2.0, 40)
+    prio = np.array([1.0, 2.0, 0.5, 8.0, 1.5])
+    base = rl.loss_and_grad(z, t, lab, np.zeros(5), net_cfg, LossConfig())
+    s_opt = np.log(2 * rl.KIND * base.L)            # d/ds [k e^-s L + s/2] = 0
+    for p in (np.ones(5), prio):
+        cfg = LossConfig(task_priorities=tuple(p))
+        res = rl.loss_and_grad(z, t, lab, s_opt, net_cfg, cfg)
+        np.testing.assert_allclose(res.d_log_vars, 0.0, atol=1e-12)   # still the optimum
+        lam = p * rl.KIND * np.exp(-s_opt)
+        np.testing.assert_allclose(lam, p / (2 * base.L), rtol=1e-12)
 
 
 def test_twin_task_definitions():
@@ -242,7 +272,8 @@ def _compare(out, g, gs, dx, ref, n_hint):
 def test_device_loss_and_gradients_match_twin_for_every_switch(queue, act, weighting, dl):
     rng = np.random.default_rng(200 + NET_SWITCHES.index((act, weighting, dl)))
     lcfg = LossConfig(weighting=weighting, distance_loss=dl,
-                      fixed_weights=(1.0, 0.5, 2.0, 1.5, 0.7))
+                      fixed_weights=(1.0, 0.5, 2.0, 1.5, 0.7),
+                      task_priorities=(1.0, 2.0, 0.5, 8.0, 1.5))
     # max_distance 1.0 < the targets' 1.5: a third of the sigmoid head's targets are clamped
     cfg, net, loss, block = _setup(queue, rng, act, lcfg, max_distance=1.0)
     n = 150  # not a multiple of the tile

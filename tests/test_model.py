@@ -15,6 +15,7 @@ from nif_cl.geometry import deform
 from nif_cl.training.dataset import DatasetConfig, linearized_first_hit, sample_rays, deformed_bounds
 from nif_cl.geometry.grid import InvertedVoxelsError
 from nif_cl.rt.ground_truth import GroundTruth
+from nif_cl.model.config import ALBEDO_PRIORITY_V3
 from nif_cl.model.model import (FORMAT_VERSION, PRESETS, Model, ModelConfig, ModelFileError,
                           preset)
 from nif_cl.rt.trace import TriangleTracer
@@ -260,8 +261,17 @@ def test_presets_and_config_round_trip():
         assert ModelConfig.from_json(v2.to_json()) == v2
         f = v2.resolved_field(4)
         assert f.midpoints and f.resolved_network().n_in == 9 * f.encoding.n_features_per_point + 3
-    with pytest.raises(ValueError, match="unknown preset version"):
-        preset("proposed", version=3)
+    # version 3: version 2 with the albedo task's priority raised (uncertainty weighting)
+    for name in PRESETS:
+        v2, v3 = preset(name, 2), preset(name, 3)
+        assert v3.field.midpoints and v3.parity_rule == v2.parity_rule
+        assert v3.field.loss.task_priorities == (1.0, 1.0, 1.0, ALBEDO_PRIORITY_V3, 1.0)
+        assert dataclasses.replace(v3, field=v3.field.with_albedo_priority(1.0)) == v2
+        assert ModelConfig.from_json(v3.to_json()) == v3
+    assert ALBEDO_PRIORITY_V3 > 1.0
+    for bad in (0, 4, True, "2"):
+        with pytest.raises(ValueError, match="unknown preset version"):
+            preset("proposed", version=bad)
     with pytest.raises(ValueError, match="unknown preset"):
         preset("nope")
     with pytest.raises(ValueError, match="unknown ModelConfig"):

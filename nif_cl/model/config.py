@@ -29,7 +29,7 @@ from ..nn.loss import LossConfig
 from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
-__all__ = ["PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset"]
+__all__ = ["ALBEDO_PRIORITY_V3", "PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset"]
 
 PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
 
@@ -140,8 +140,14 @@ class ModelConfig(Config):
 
 #: preset versions: 1 the paper's inputs (2 points a segment) and decision; 2 also each
 #: segment's midpoint (``FieldConfig.midpoints``) and, with K = 1, the run-parity rule
-#: (``ModelConfig.parity_rule``; docs/design.md §9, §13, §15)
-PRESET_VERSIONS = (1, 2)
+#: (``ModelConfig.parity_rule``; docs/design.md §9, §13, §15); 3 version 2 with the albedo
+#: task's priority raised to :data:`ALBEDO_PRIORITY_V3` (``LossConfig.task_priorities``,
+#: docs/design.md §12; read by the uncertainty weighting only, so the baselines' fixed
+#: weights are version 2's)
+PRESET_VERSIONS = (1, 2, 3)
+
+#: the albedo priority of preset version 3 (bench/ablation_accuracy.py rows ``alb2``..``alb4``)
+ALBEDO_PRIORITY_V3 = 4.0
 
 
 def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
@@ -152,7 +158,10 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     (``FieldConfig.midpoints``: on the default scene at the quickstart budget normal error
     5.3° → 4.4°, distance 0.128 → 0.100 voxel, false misses 0.71 → 0.57 %, ~1.1× the query
     time) and, where K = 1, the run-parity rule (``parity_rule``: on the twisted bunny false
-    misses 0.86 → 0.46 %, distance 0.21 → 0.15 voxel; README "Accuracy work")."""
+    misses 0.86 → 0.46 %, distance 0.21 → 0.15 voxel; README "Accuracy work"); 3 version 2
+    with the albedo task's priority :data:`ALBEDO_PRIORITY_V3` in the uncertainty weighting
+    (``LossConfig.task_priorities``: with priority 1 the default scene's checker texture is
+    not learned; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     if isinstance(version, bool) or version not in PRESET_VERSIONS:
@@ -172,8 +181,11 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     bad = sorted(set(overrides) - {f.name for f in dataclasses.fields(ModelConfig)})
     if bad:
         raise ValueError(f"unknown ModelConfig field(s) {bad} in preset overrides")
-    if version == 2:
+    if version >= 2:
         base = dataclasses.replace(base, field=base.field.with_midpoints())
+        if version >= 3:
+            base = dataclasses.replace(
+                base, field=base.field.with_albedo_priority(ALBEDO_PRIORITY_V3))
         if "parity_rule" not in overrides:
             # the parity rule needs K = 1 windows: on wherever the overrides keep K = 1
             base = dataclasses.replace(

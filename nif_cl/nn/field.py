@@ -76,7 +76,7 @@ import numpy as np
 from .. import runtime
 from ..config import Config
 from .encoding import Encoding, EncodingConfig
-from .loss import LOSS_OUT_SIZE, Loss, LossConfig, LossTerms, check_targets, output_columns
+from .loss import LOSS_OUT_SIZE, TASKS, Loss, LossConfig, LossTerms, check_targets, output_columns
 from .network import Network, NetworkConfig
 from .optim import Adam, OptimizerConfig
 from .params import ParameterLayout, allocate_parameters
@@ -166,6 +166,14 @@ class FieldConfig(Config):
         if self.network is None:
             return f
         return dataclasses.replace(f, network=dataclasses.replace(self.network, n_in=f.n_in))
+
+    def with_albedo_priority(self, priority: float) -> "FieldConfig":
+        """This config with the albedo task's priority (``LossConfig.task_priorities[3]``)
+        set to ``priority``; the other tasks' stay as they are."""
+        pr = list(self.loss.task_priorities)
+        pr[TASKS.index("albedo")] = priority
+        return dataclasses.replace(self, loss=dataclasses.replace(self.loss,
+                                                                  task_priorities=tuple(pr)))
 
     @property
     def n_encoded_points(self) -> int:

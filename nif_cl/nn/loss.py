@@ -20,8 +20,9 @@ samples with target ``hit > 0.5``; ``w_s`` is the optional per-sample weight, el
 
 Weighting (``LossConfig.weighting``):
 
-* ``"uncertainty"`` (default, paper): ``total = sum_i k_i exp(-s_i) L_i + 0.5 s_i`` with
-  ``k_i = 1`` for classification and ``0.5`` for regression; the ``s_i = log sigma_i^2``
+* ``"uncertainty"`` (default, paper): ``total = sum_i p_i (k_i exp(-s_i) L_i + 0.5 s_i)``
+  with ``k_i = 1`` for classification and ``0.5`` for regression, ``p_i`` the task
+  priorities (``task_priorities``, default 1: the paper's loss); the ``s_i = log sigma_i^2``
   are trainable (group ``"loss_log_vars"``, initialized to ``init_log_vars``, default 0).
 * ``"fixed"`` (LSNIF baseline): ``total = sum_i lambda_i L_i`` with ``lambda_i =
   fixed_weights[i]`` (default all 1); the ``s_i`` block still exists (same parameter
@@ -195,6 +196,13 @@ class LossConfig(Config):
                     loss smooth and finite at ``n = 0``).
     fixed_weights:  ``lambda_i`` for ``weighting="fixed"``, in TASKS order (default 1s).
     init_log_vars:  initial ``s_i`` (default 0, i.e. ``sigma_i = 1``).
+    task_priorities: ``p_i`` of ``weighting="uncertainty"``, in TASKS order (default 1s, the
+                    paper's loss): each task's whole term ``k_i exp(-s_i) L_i + 0.5 s_i`` is
+                    multiplied by ``p_i``.  A constant factor on ``L_i`` alone cancels
+                    once ``s_i`` has adapted (the learned weight is ``1 / (2 L_i)`` whatever
+                    the factor); ``p_i`` does not: at the optimum the task's weight is
+                    ``p_i / (2 L_i)``.  Preset version 3 raises the albedo's to 8 (README
+                    "Accuracy work").  Not read with ``weighting="fixed"``.
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; the two tuples as lists).
     """
@@ -205,6 +213,7 @@ class LossConfig(Config):
     normal_eps: float = 1e-6
     fixed_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0)
     init_log_vars: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
+    task_priorities: tuple = (1.0, 1.0, 1.0, 1.0, 1.0)
 
     def __post_init__(self):
         if self.weighting not in _WEIGHTINGS:
@@ -219,7 +228,7 @@ class LossConfig(Config):
             raise ValueError(f"LossConfig.normal_eps must be > 0, got {self.normal_eps!r}")
         object.__setattr__(self, "distance_eps", de)
         object.__setattr__(self, "normal_eps", ne)
-        for name in ("fixed_weights", "init_log_vars"):
+        for name in ("fixed_weights", "init_log_vars", "task_priorities"):
             v = getattr(self, name)
             if np.isscalar(v):
                 v = (v,) * 5
@@ -229,6 +238,8 @@ class LossConfig(Config):
             object.__setattr__(self, name, v)
         if any(x < 0 for x in self.fixed_weights):
             raise ValueError(f"LossConfig.fixed_weights must be >= 0, got {self.fixed_weights}")
+        if any(x <= 0 for x in self.task_priorities):
+            raise ValueError(f"LossConfig.task_priorities must be > 0, got {self.task_priorities}")
 
     def resolved_distance_loss(self, distance_activation: str) -> str:
         """``"log_mse"`` or ``"mse"`` for a network whose distance head is
@@ -309,6 +320,8 @@ class Loss:
         }
         for i, w in enumerate(c.fixed_weights):
             d[f"LOSS_FIXED_W{i}"] = float(w)
+        for i, p in enumerate(c.task_priorities):
+            d[f"LOSS_PRIO{i}"] = float(p)
         return d
 
     @staticmethod

@@ -153,9 +153,10 @@ def loss_and_grad(z, targets, labels, log_vars, net_cfg, loss_cfg, weights=None,
     active = sums > 0
     big_l = np.where(active, (wc * l).sum(0) / np.where(active, sums, 1.0), 0.0)
     if loss_cfg.weighting == "uncertainty":
-        lam = KIND * np.exp(-s)
-        terms = np.where(active, lam * big_l + 0.5 * s, 0.0)
-        d_s = np.where(active, -lam * big_l + 0.5, 0.0)
+        prio = np.asarray(getattr(loss_cfg, "task_priorities", (1.0,) * 5), dtype=np.float64)
+        lam = prio * KIND * np.exp(-s)
+        terms = np.where(active, lam * big_l + 0.5 * prio * s, 0.0)
+        d_s = np.where(active, -lam * big_l + 0.5 * prio, 0.0)
     else:
         lam = np.asarray(loss_cfg.fixed_weights, dtype=np.float64)
         terms = np.where(active, lam * big_l, 0.0)
