@@ -63,6 +63,31 @@
 #define LOSS_PRIO4 1.0f
 #endif
 
+/* the lowest s_i the uncertainty weighting uses (LossConfig.loss_floors): s_i enters the
+ * weight as max(s_i, LOSS_SMIN_i) = max(s_i, log(2 k_i L_floor)), so a task whose loss goes
+ * to 0 (a constant albedo) cannot take an unbounded weight; -FLT_MAX = no floor (paper) */
+#ifndef LOSS_SMIN0
+#define LOSS_SMIN0 (-FLT_MAX)
+#endif
+#ifndef LOSS_SMIN1
+#define LOSS_SMIN1 (-FLT_MAX)
+#endif
+#ifndef LOSS_SMIN2
+#define LOSS_SMIN2 (-FLT_MAX)
+#endif
+#ifndef LOSS_SMIN3
+#define LOSS_SMIN3 (-FLT_MAX)
+#endif
+#ifndef LOSS_SMIN4
+#define LOSS_SMIN4 (-FLT_MAX)
+#endif
+
+inline float task_smin(const int i)
+{
+    return i == 0 ? LOSS_SMIN0 : i == 1 ? LOSS_SMIN1 : i == 2 ? LOSS_SMIN2
+         : i == 3 ? LOSS_SMIN3 : LOSS_SMIN4;
+}
+
 inline float task_prio(const int i)
 {
     return i == 0 ? LOSS_PRIO0 : i == 1 ? LOSS_PRIO1 : i == 2 ? LOSS_PRIO2

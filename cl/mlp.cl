@@ -357,7 +357,8 @@ __kernel void mlp_prepare(__global const float *params, const int off_loss,
         for (int i = 0; i < 5; ++i) {
             const float cnt = i == 0 ? a : b;
 #if LOSS_WEIGHTING == 0
-            const float lam = task_prio(i) * (task_kind(i) * exp(-params[off_loss + i]));
+            const float lam = task_prio(i) * (task_kind(i) * exp(-fmax(params[off_loss + i],
+                                                                        task_smin(i))));
 #else
             const float lam = fixed_w(i);
 #endif
@@ -795,9 +796,11 @@ __kernel void mlp_finalize(__global const float *params, const int off_loss,
 #if LOSS_WEIGHTING == 0
         const float s = params[off_loss + i];
         const float p = task_prio(i);
-        const float lam = p * (task_kind(i) * exp(-s));
-        const float term = cnt > 0.0f ? lam * L + (0.5f * p) * s : 0.0f;
-        const float gs = cnt > 0.0f ? 0.5f * p - lam * L : 0.0f;
+        /* s enters as max(s, floor): below the floor the term is constant and s stays */
+        const float se = fmax(s, task_smin(i));
+        const float lam = p * (task_kind(i) * exp(-se));
+        const float term = cnt > 0.0f ? lam * L + (0.5f * p) * se : 0.0f;
+        const float gs = cnt > 0.0f && s > task_smin(i) ? 0.5f * p - lam * L : 0.0f;
 #else
         const float term = cnt > 0.0f ? fixed_w(i) * L : 0.0f;
         const float gs = 0.0f;

@@ -5,8 +5,9 @@
 
 The bundled ``default`` scene (a column with rings and a sphere, four materials) under the
 ``twist`` family: trains the ``proposed`` preset (pose distribution, log distance,
-uncertainty weighting, PE∘hash-grid encoding; the full run also encodes each segment's
-midpoint and decays the learning rate by a cosine), then
+uncertainty weighting, PE∘hash-grid encoding; the full run is preset version 3: it also
+encodes each segment's midpoint, uses the run-parity hit rule and raises the albedo task's
+priority, and it decays the learning rate by a cosine), then
 
 * renders one held-out pose with the model beside the exact deformed mesh, with error
   maps (EXR + PNG files of both, and one overview PNG: rows normal / albedo / depth /
@@ -106,11 +107,13 @@ def main(argv=None) -> int:
     deformation = make_deformation(args.deformation)
     mesh = data.load(args.scene)
     t0 = time.perf_counter()
-    # full run: preset version 2 also encodes each segment's midpoint
-    # (FieldConfig.midpoints, the best input of bench/ablation_accuracy.py: normal error
-    # 5.3 -> 4.4 deg, distance 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the
-    # exact mesh)
-    mcfg = preset("proposed", version=1 if args.quick else 2, resolution=R)
+    # full run: preset version 3 encodes each segment's midpoint too (FieldConfig.midpoints,
+    # the best input of bench/ablation_accuracy.py: normal error 5.3 -> 4.4 deg, distance
+    # 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the exact mesh), decides runs
+    # between exterior and interior cells by parity (ModelConfig.parity_rule), and gives the
+    # albedo task priority 4 (LossConfig.task_priorities: albedo PSNR 14 -> 27.6 dB, the
+    # checkers learned, for normal error 4.4 -> 5.8 deg)
+    mcfg = preset("proposed", version=1 if args.quick else 3, resolution=R)
     model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0
     print(f"scene {args.scene!r}: {mesh.n_faces} triangles -> {model.voxels.n_occupied} voxels "

@@ -34,7 +34,7 @@ def test_config_defaults_json_and_switches():
     assert c.weighting == "uncertainty" and c.distance_loss == "auto"
     assert c.distance_eps == 1e-3 and c.normal_eps == 1e-6
     assert c.fixed_weights == (1.0,) * 5 and c.init_log_vars == (0.0,) * 5
-    assert c.task_priorities == (1.0,) * 5
+    assert c.task_priorities == (1.0,) * 5 and c.loss_floors == (0.0,) * 5
     assert c.resolved_distance_loss("relu") == "log_mse"
     assert c.resolved_distance_loss("sigmoid") == "mse"
     assert LossConfig(distance_loss="mse").resolved_distance_loss("relu") == "mse"
@@ -42,7 +42,7 @@ def test_config_defaults_json_and_switches():
     for cfg in (c, LossConfig(weighting="fixed", distance_loss="log_mse", distance_eps=0.01,
                               normal_eps=1e-4, fixed_weights=(1, 2, 3, 4, 5),
                               init_log_vars=0.5),
-                LossConfig(task_priorities=(1, 1, 1, 8, 1))):
+                LossConfig(task_priorities=(1, 1, 1, 8, 1), loss_floors=(0, 0, 0, 0.01, 0))):
         s = cfg.to_json()
         assert json.loads(s) == cfg.to_dict()
         assert LossConfig.from_json(s) == cfg
@@ -60,6 +60,7 @@ def test_config_defaults_json_and_switches():
     (dict(init_log_vars=(0, 0, 0, 0, float("inf"))), "must be finite"),
     (dict(fixed_weights=("a",) * 5), "must be a number"),
     (dict(task_priorities=(1, 1, 1, 0, 1)), "task_priorities must be > 0"),
+    (dict(loss_floors=(0, 0, 0, -0.01, 0)), "loss_floors must be >= 0"),
     (dict(task_priorities=(1, 1, float("nan"), 1, 1)), "must be finite"),
 ])
 def test_bad_config_values_raise(kw, match):
@@ -143,7 +144,8 @@ def test_twin_loss_gradients_match_finite_differences(act, weighting, dl):
     # task priorities other than 1 (only read by the uncertainty weighting)
     lcfg = LossConfig(weighting=weighting, distance_loss=dl,
                       fixed_weights=(1.0, 0.5, 2.0, 1.5, 0.7),
-                      task_priorities=(1.0, 2.0, 0.5, 8.0, 1.5))
+                      task_priorities=(1.0, 2.0, 0.5, 8.0, 1.5),
+                      loss_floors=(0.0, 0.5, 0.0, 2.0, 0.2))
     n = 30
     z = rng.normal(size=(n, net_cfg.n_out))
     z[:, 1] = rng.uniform(0.05, 2.0, n) * np.where(rng.random(n) < 0.8, 1, -1)
@@ -151,6 +153,8 @@ def test_twin_loss_gradients_match_finite_differences(act, weighting, dl):
     t = t.astype(np.float64)
     w = rng.uniform(0.2, 2.0, n)
     s = rng.normal(0, 0.5, 5)
+    s[3] = -0.3          # below its floor's log(2 * 0.5 * 2.0) = 0.69: the clamped side
+    s[1] = 0.2           # above its floor's log(0.5) = -0.69
     res = rl.loss_and_grad(z, t, lab, s, net_cfg, lcfg, weights=w)
     h = 1e-6
 
@@ -171,9 +175,14 @@ def test_twin_loss_gradients_match_finite_differences(act, weighting, dl):
         np.testing.assert_allclose(res.total, (np.array(lcfg.fixed_weights) * res.L).sum())
     else:
         # each task's whole term is scaled by its priority (LossConfig.task_priorities)
+        # each task's whole term is scaled by its priority, and s_i enters the weight no
+        # lower than log(2 k_i L_floor) (LossConfig.loss_floors; 0 = no floor)
         p = np.array(lcfg.task_priorities)
-        np.testing.assert_allclose(res.terms, p * (rl.KIND * np.exp(-s) * res.L + 0.5 * s),
+        fl = np.array(lcfg.loss_floors)
+        s_w = np.where(fl > 0, np.maximum(s, np.log(2 * rl.KIND * np.maximum(fl, 1e-300))), s)
+        np.testing.assert_allclose(res.terms, p * (rl.KIND * np.exp(-s_w) * res.L + 0.5 * s_w),
                                    rtol=1e-12)
+        assert res.d_log_vars[3] == 0.0      # s_3 below its floor: constant, gradient 0
 
 
 def test_task_priorities_scale_the_weight_at_the_log_variance_optimum():
@@ -273,7 +282,8 @@ def test_device_loss_and_gradients_match_twin_for_every_switch(queue, act, weigh
     rng = np.random.default_rng(200 + NET_SWITCHES.index((act, weighting, dl)))
     lcfg = LossConfig(weighting=weighting, distance_loss=dl,
                       fixed_weights=(1.0, 0.5, 2.0, 1.5, 0.7),
-                      task_priorities=(1.0, 2.0, 0.5, 8.0, 1.5))
+                      task_priorities=(1.0, 2.0, 0.5, 8.0, 1.5),
+                      loss_floors=(0.0, 0.5, 0.0, 2.0, 0.2))
     # max_distance 1.0 < the targets' 1.5: a third of the sigmoid head's targets are clamped
     cfg, net, loss, block = _setup(queue, rng, act, lcfg, max_distance=1.0)
     n = 150  # not a multiple of the tile
@@ -281,9 +291,12 @@ def test_device_loss_and_gradients_match_twin_for_every_switch(queue, act, weigh
     t, lab = _targets(rng, n, cfg.n_materials)
     assert (t[:, 1] > cfg.max_distance).mean() > 0.2
     lv = rng.normal(0, 0.4, 5).astype(np.float32)
+    lv[3], lv[1] = -0.3, 0.2      # one s_i below its floor (clamped), one above
     out, g, gs, dx = _run(queue, net, loss, block, lv, x, t, lab)
     ref = rm.train_step(block.astype(np.float64), lv.astype(np.float64), cfg, lcfg, x, t, lab)
     _compare(out, g, gs, dx, ref, n)
+    if weighting == "uncertainty":   # the clamped s_i: constant below its floor
+        assert gs[3] == 0.0 and gs[1] != 0.0
     assert out[LOSS_OUT["flag"]] == 0 and out[LOSS_OUT["n_bad_samples"]] == 0
     if weighting == "fixed":
         assert np.all(gs == 0)

@@ -96,6 +96,8 @@ __all__ = [
 ]
 
 TASKS = ("occlusion", "distance", "normal", "albedo", "material")
+#: k_i of the uncertainty weighting: 1 for classification, 0.5 for regression (cl/loss.h)
+_KIND = (1.0, 0.5, 0.5, 0.5, 1.0)
 CLASSIFICATION = ("occlusion", "material")
 REGRESSION = ("distance", "normal", "albedo")
 TARGET_COLUMNS = ("hit", "distance", "nx", "ny", "nz", "r", "g", "b")
@@ -203,6 +205,13 @@ class LossConfig(Config):
                     the factor); ``p_i`` does not: at the optimum the task's weight is
                     ``p_i / (2 L_i)``.  Preset version 3 raises the albedo's to 8 (README
                     "Accuracy work").  Not read with ``weighting="fixed"``.
+    loss_floors:    ``L_floor,i >= 0`` of ``weighting="uncertainty"``, in TASKS order
+                    (default 0s: none, the paper's loss): the weight uses
+                    ``max(s_i, log(2 k_i L_floor,i))`` in place of ``s_i`` (in both the
+                    weight and the regularizer), so a task whose loss goes to 0 (a mesh of
+                    one colour: albedo L1 ~1e-4) weighs at most ``p_i / (2 L_floor,i)``
+                    instead of growing without bound; below the floor ``s_i`` gets gradient
+                    0 and stays.  Not read with ``weighting="fixed"``.
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; the two tuples as lists).
     """
@@ -214,6 +223,7 @@ class LossConfig(Config):
     fixed_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0)
     init_log_vars: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
     task_priorities: tuple = (1.0, 1.0, 1.0, 1.0, 1.0)
+    loss_floors: tuple = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self):
         if self.weighting not in _WEIGHTINGS:
@@ -228,7 +238,7 @@ class LossConfig(Config):
             raise ValueError(f"LossConfig.normal_eps must be > 0, got {self.normal_eps!r}")
         object.__setattr__(self, "distance_eps", de)
         object.__setattr__(self, "normal_eps", ne)
-        for name in ("fixed_weights", "init_log_vars", "task_priorities"):
+        for name in ("fixed_weights", "init_log_vars", "task_priorities", "loss_floors"):
             v = getattr(self, name)
             if np.isscalar(v):
                 v = (v,) * 5
@@ -240,6 +250,8 @@ class LossConfig(Config):
             raise ValueError(f"LossConfig.fixed_weights must be >= 0, got {self.fixed_weights}")
         if any(x <= 0 for x in self.task_priorities):
             raise ValueError(f"LossConfig.task_priorities must be > 0, got {self.task_priorities}")
+        if any(x < 0 for x in self.loss_floors):
+            raise ValueError(f"LossConfig.loss_floors must be >= 0, got {self.loss_floors}")
 
     def resolved_distance_loss(self, distance_activation: str) -> str:
         """``"log_mse"`` or ``"mse"`` for a network whose distance head is
@@ -322,6 +334,9 @@ class Loss:
             d[f"LOSS_FIXED_W{i}"] = float(w)
         for i, p in enumerate(c.task_priorities):
             d[f"LOSS_PRIO{i}"] = float(p)
+        for i, f in enumerate(c.loss_floors):
+            if f > 0:    # s_i >= log(2 k_i L_floor); else the header's -FLT_MAX (no floor)
+                d[f"LOSS_SMIN{i}"] = float(math.log(2.0 * _KIND[i] * f))
         return d
 
     @staticmethod

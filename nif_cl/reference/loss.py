@@ -154,9 +154,13 @@ def loss_and_grad(z, targets, labels, log_vars, net_cfg, loss_cfg, weights=None,
     big_l = np.where(active, (wc * l).sum(0) / np.where(active, sums, 1.0), 0.0)
     if loss_cfg.weighting == "uncertainty":
         prio = np.asarray(getattr(loss_cfg, "task_priorities", (1.0,) * 5), dtype=np.float64)
-        lam = prio * KIND * np.exp(-s)
-        terms = np.where(active, lam * big_l + 0.5 * prio * s, 0.0)
-        d_s = np.where(active, -lam * big_l + 0.5 * prio, 0.0)
+        floor = np.asarray(getattr(loss_cfg, "loss_floors", (0.0,) * 5), dtype=np.float64)
+        with np.errstate(divide="ignore"):
+            s_min = np.where(floor > 0, np.log(2 * KIND * floor), -np.inf)
+        se = np.maximum(s, s_min)           # below its floor s_i is constant: gradient 0
+        lam = prio * KIND * np.exp(-se)
+        terms = np.where(active, lam * big_l + 0.5 * prio * se, 0.0)
+        d_s = np.where(active & (s > s_min), -lam * big_l + 0.5 * prio, 0.0)
     else:
         lam = np.asarray(loss_cfg.fixed_weights, dtype=np.float64)
         terms = np.where(active, lam * big_l, 0.0)
