@@ -48,7 +48,7 @@ from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_head
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
-from nif_cl.model.config import ALBEDO_PRIORITY_V3  # noqa: E402
+from nif_cl.model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3  # noqa: E402
 from nif_cl.model.model import PRESETS  # noqa: E402
 from nif_cl.evaluation.render import render, render_reference  # noqa: E402
 
@@ -159,7 +159,7 @@ def main(argv=None) -> int:
             extra = {}
             if cfg["recipe"] == "v5" and pname == "proposed":
                 # preset version 3: only the uncertainty weighting reads task priorities
-                extra = dict(albedo_priority=ALBEDO_PRIORITY_V3)
+                extra = dict(albedo_priority=ALBEDO_PRIORITY_V3, albedo_floor=ALBEDO_FLOOR_V3)
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings, **extra)
             if cfg["recipe"] in ("v3", "v4", "v5"):
@@ -221,6 +221,7 @@ def main(argv=None) -> int:
                   **js, "recipe": cfg["recipe"], "cases": [f"{f}:{s}" for f, s in cfg["cases"]],
                   "proposed_albedo_priority": ALBEDO_PRIORITY_V3 if cfg["recipe"] == "v5"
                   else 1.0,
+                  "proposed_albedo_floor": ALBEDO_FLOOR_V3 if cfg["recipe"] == "v5" else 0.0,
                   "poses": int(cfg["poses"]), "rays": int(cfg["rays"]),
                   "presets": cfg["presets"], "ray_mix": list(ev.DEFAULT_RAY_MIX),
                   "paper_config": {"R": R, "L": 2, "N0": 64, "Fdim": 3,

@@ -15,7 +15,7 @@ from nif_cl.geometry import deform
 from nif_cl.training.dataset import DatasetConfig, linearized_first_hit, sample_rays, deformed_bounds
 from nif_cl.geometry.grid import InvertedVoxelsError
 from nif_cl.rt.ground_truth import GroundTruth
-from nif_cl.model.config import ALBEDO_PRIORITY_V3
+from nif_cl.model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3
 from nif_cl.model.model import (FORMAT_VERSION, PRESETS, Model, ModelConfig, ModelFileError,
                           preset)
 from nif_cl.rt.trace import TriangleTracer
@@ -266,9 +266,10 @@ def test_presets_and_config_round_trip():
         v2, v3 = preset(name, 2), preset(name, 3)
         assert v3.field.midpoints and v3.parity_rule == v2.parity_rule
         assert v3.field.loss.task_priorities == (1.0, 1.0, 1.0, ALBEDO_PRIORITY_V3, 1.0)
-        assert dataclasses.replace(v3, field=v3.field.with_albedo_priority(1.0)) == v2
+        assert v3.field.loss.loss_floors == (0.0, 0.0, 0.0, ALBEDO_FLOOR_V3, 0.0)
+        assert dataclasses.replace(v3, field=v3.field.with_albedo_priority(1.0, 0.0)) == v2
         assert ModelConfig.from_json(v3.to_json()) == v3
-    assert ALBEDO_PRIORITY_V3 > 1.0
+    assert ALBEDO_PRIORITY_V3 > 1.0 and ALBEDO_FLOOR_V3 > 0.0
     for bad in (0, 4, True, "2"):
         with pytest.raises(ValueError, match="unknown preset version"):
             preset("proposed", version=bad)

@@ -29,7 +29,7 @@ from ..nn.loss import LossConfig
 from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
-__all__ = ["ALBEDO_PRIORITY_V3", "PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset"]
+__all__ = ["ALBEDO_FLOOR_V3", "ALBEDO_PRIORITY_V3", "PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset"]
 
 PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
 
@@ -141,13 +141,16 @@ class ModelConfig(Config):
 #: preset versions: 1 the paper's inputs (2 points a segment) and decision; 2 also each
 #: segment's midpoint (``FieldConfig.midpoints``) and, with K = 1, the run-parity rule
 #: (``ModelConfig.parity_rule``; docs/design.md §9, §13, §15); 3 version 2 with the albedo
-#: task's priority raised to :data:`ALBEDO_PRIORITY_V3` (``LossConfig.task_priorities``,
-#: docs/design.md §12; read by the uncertainty weighting only, so the baselines' fixed
+#: task's priority raised to :data:`ALBEDO_PRIORITY_V3` and its loss floored at
+#: :data:`ALBEDO_FLOOR_V3` (``LossConfig.task_priorities`` / ``loss_floors``, docs/design.md §12; read by the uncertainty weighting only, so the baselines' fixed
 #: weights are version 2's)
 PRESET_VERSIONS = (1, 2, 3)
 
 #: the albedo priority of preset version 3 (bench/ablation_accuracy.py rows ``alb2``..``alb4``)
 ALBEDO_PRIORITY_V3 = 4.0
+#: the albedo loss floor of preset version 3 (``LossConfig.loss_floors``: an L1 of 0.01, ~40
+#: dB; keeps a one-colour mesh's albedo weight bounded)
+ALBEDO_FLOOR_V3 = 0.01
 
 
 def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
@@ -159,9 +162,10 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     5.3° → 4.4°, distance 0.128 → 0.100 voxel, false misses 0.71 → 0.57 %, ~1.1× the query
     time) and, where K = 1, the run-parity rule (``parity_rule``: on the twisted bunny false
     misses 0.86 → 0.46 %, distance 0.21 → 0.15 voxel; README "Accuracy work"); 3 version 2
-    with the albedo task's priority :data:`ALBEDO_PRIORITY_V3` in the uncertainty weighting
-    (``LossConfig.task_priorities``: with priority 1 the default scene's checker texture is
-    not learned; README "Accuracy work")."""
+    with the albedo task's priority :data:`ALBEDO_PRIORITY_V3` and loss floor
+    :data:`ALBEDO_FLOOR_V3` in the uncertainty weighting (``LossConfig.task_priorities``,
+    ``loss_floors``: with priority 1 the default scene's checker texture is not learned;
+    the normals lose some accuracy; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     if isinstance(version, bool) or version not in PRESET_VERSIONS:
@@ -184,8 +188,8 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     if version >= 2:
         base = dataclasses.replace(base, field=base.field.with_midpoints())
         if version >= 3:
-            base = dataclasses.replace(
-                base, field=base.field.with_albedo_priority(ALBEDO_PRIORITY_V3))
+            base = dataclasses.replace(base, field=base.field.with_albedo_priority(
+                ALBEDO_PRIORITY_V3, floor=ALBEDO_FLOOR_V3))
         if "parity_rule" not in overrides:
             # the parity rule needs K = 1 windows: on wherever the overrides keep K = 1
             base = dataclasses.replace(

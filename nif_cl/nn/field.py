@@ -167,13 +167,18 @@ class FieldConfig(Config):
             return f
         return dataclasses.replace(f, network=dataclasses.replace(self.network, n_in=f.n_in))
 
-    def with_albedo_priority(self, priority: float) -> "FieldConfig":
-        """This config with the albedo task's priority (``LossConfig.task_priorities[3]``)
-        set to ``priority``; the other tasks' stay as they are."""
+    def with_albedo_priority(self, priority: float, floor: float | None = None) -> "FieldConfig":
+        """This config with the albedo task's priority (``LossConfig.task_priorities``) set
+        to ``priority`` and, when given, its loss floor (``LossConfig.loss_floors``) to
+        ``floor``; the other tasks' stay as they are."""
+        i = TASKS.index("albedo")
         pr = list(self.loss.task_priorities)
-        pr[TASKS.index("albedo")] = priority
-        return dataclasses.replace(self, loss=dataclasses.replace(self.loss,
-                                                                  task_priorities=tuple(pr)))
+        pr[i] = priority
+        fl = list(self.loss.loss_floors)
+        if floor is not None:
+            fl[i] = floor
+        return dataclasses.replace(self, loss=dataclasses.replace(
+            self.loss, task_priorities=tuple(pr), loss_floors=tuple(fl)))
 
     @property
     def n_encoded_points(self) -> int:
