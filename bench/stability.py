@@ -78,6 +78,7 @@ from nif_cl.evaluation import metrics  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
 from nif_cl.geometry.mesh import load_mesh  # noqa: E402
+from nif_cl.model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3  # noqa: E402
 from nif_cl.model.model import PRESETS  # noqa: E402
 from nif_cl.rt.traverse import Traverser, corner_dets  # noqa: E402
 from nif_cl.geometry.voxelize import voxelize, winding_number  # noqa: E402
@@ -115,6 +116,10 @@ def parse_args(argv=None):
                    help="the hard section's models are preset version 2: segment midpoints "
                         "(FieldConfig.midpoints) and the run-parity rule (e.g. --sections hard "
                         "--out bench/results/stability_mid.json)")
+    p.add_argument("--version3", action="store_true",
+                   help="with --midpoints: the hard section's proposed models are preset "
+                        "version 3 (the albedo task's priority and floor; the baselines' "
+                        "fixed weights do not read them, so their models stay version 2's)")
     p.add_argument("--out", default=None)
     for k, v in FULL.items():
         p.add_argument("--" + k.replace("_", "-"), type=type(v), default=None)
@@ -124,6 +129,9 @@ def parse_args(argv=None):
         if getattr(a, k) is not None:
             cfg[k] = getattr(a, k)
     cfg["midpoints"] = bool(a.midpoints)
+    if a.version3 and not a.midpoints:
+        p.error("--version3 needs --midpoints (version 3 is version 2 + the albedo priority)")
+    cfg["version3"] = bool(a.version3)
     cfg["sections"] = [s for s in a.sections.split(",") if s]
     bad = sorted(set(cfg["sections"]) - set(SECTIONS) - set(EXTRA_SECTIONS))
     if bad:
@@ -453,9 +461,18 @@ def section_hard(cfg, q):
         settings["midpoints"] = True
         out["settings"]["midpoints"] = True
 
+    if cfg.get("version3"):
+        out["settings"]["version3"] = True
+
     def v2(model):
         """--midpoints: preset version 2, so the parity rule too (query time, K = 1)."""
         return with_parity_rule(model) if cfg.get("midpoints") else model
+
+    def v3(pname):
+        """--version3: the proposed model's albedo priority and floor (preset version 3)."""
+        if cfg.get("version3") and pname == "proposed":
+            return dict(albedo_priority=ALBEDO_PRIORITY_V3, albedo_floor=ALBEDO_FLOOR_V3)
+        return {}
 
     def record(name, pname, rows, extra=None):
         m = mean_rows(rows)
@@ -475,7 +492,7 @@ def section_hard(cfg, q):
         sheet_set["midpoints"] = True
     for pname in [p for p in cfg["presets"] if p != "lsnif-static"]:
         model, summ = load_or_train(sheet, "sheet", "twist", pname, queue=q,
-                                    use_cache=cfg["cache"], **sheet_set)
+                                    use_cache=cfg["cache"], **sheet_set, **v3(pname))
         model = v2(model)
         refs = Refs(model, q)
         rows = []
@@ -494,7 +511,7 @@ def section_hard(cfg, q):
     tp_case = next(((f, s) for f, s in cfg["cases"] if s == "teapot"), ("skinning", "teapot"))
     for pname in cfg["presets"]:
         model, summ = load_or_train(teapot, "teapot", tp_case[0], pname, queue=q,
-                                    use_cache=cfg["cache"], **settings)
+                                    use_cache=cfg["cache"], **settings, **v3(pname))
         model = v2(model)
         refs = Refs(model, q)
         rows_h, rows_b = [], []
@@ -512,7 +529,7 @@ def section_hard(cfg, q):
     bunny = data.load("bunny")
     for pname in cfg["presets"]:
         model, summ = load_or_train(bunny, "bunny", "twist", pname, queue=q,
-                                    use_cache=cfg["cache"], **settings)
+                                    use_cache=cfg["cache"], **settings, **v3(pname))
         model = v2(model)
         refs = Refs(model, q)
         poses = held_out(model, cfg["hard_poses"], cfg["seed"] + 7)
