@@ -136,6 +136,20 @@ def test_config_nbytes_matches_model():
         cfg = A.knobs_to_config(k, vox)
         m = Model(mesh, deform.Twist(), cfg, normalize=False, _voxels=vox, _transform=tf)
         assert A.config_nbytes(cfg, mesh.n_materials) == m.nbytes
+    # preset versions: the knobs' field keeps the version's changes (midpoints, the parity
+    # rule, version 3's albedo priority), and the byte count follows the larger MLP input
+    from nif_cl.model.config import ALBEDO_PRIORITY_V3
+
+    k = A.DEFAULT_START
+    v1, v2, v3 = (A.knobs_to_config(k, vox, preset_version=v) for v in (1, 2, 3))
+    assert not v1.field.midpoints and not v1.parity_rule
+    assert v2.field.midpoints and v2.parity_rule and v3.field.midpoints
+    assert v2.field.encoding == v1.field.encoding and v2.field.width == v1.field.width
+    assert v3.field.loss.task_priorities[3] == ALBEDO_PRIORITY_V3
+    m2 = Model(mesh, deform.Twist(), v2, normalize=False, _voxels=vox, _transform=tf)
+    assert A.config_nbytes(v2, mesh.n_materials) == m2.nbytes > A.config_nbytes(v1, mesh.n_materials)
+    with pytest.raises(ValueError, match="unknown preset version"):
+        A.knobs_to_config(k, vox, preset_version=4)
 
 
 def test_autosize_bad_arguments():
@@ -214,3 +228,24 @@ def test_cli_train_target_flags(tmp_path, capsys):
                      "--target-distance-voxels", "0.4"]) == 2
     assert "proposed" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_autosize_cli_preset_version_and_quickstart_recipe(tmp_path):
+    """``--preset-version 2 --quickstart-recipe``: every trial is a version-2 model (segment
+    midpoints, the parity rule) trained with the cosine decay and the quickstart's ray mix,
+    and the JSON says so."""
+    import json
+
+    from nif_cl.model.model import Model
+
+    js, nif = tmp_path / "a.json", tmp_path / "a.nif"
+    assert A.main(["--mesh", "teapot", "--steps", "20", "--batch-size", "512",
+                   "--max-trials", "1", "--eval-poses", "1", "--eval-rays", "256",
+                   "--no-default", "--preset-version", "2", "--quickstart-recipe",
+                   "--json", str(js), "--save", str(nif)]) == 0
+    d = json.loads(js.read_text())
+    assert d["preset_version"] == 2 and d["quickstart_recipe"] is True
+    m = Model.load(nif)
+    assert m.field.config.midpoints and m.config.parity_rule
+    tc = m.training["train_config"]
+    assert tc["lr_schedule"] == "cosine" and tc["dataset"]["secondary_fraction"] == 0.35

@@ -271,11 +271,16 @@ def sized_encoding(occupancy, encoding: EncodingConfig, **kw) -> EncodingConfig:
 
 # --------------------------------------------------------------------------- configs
 
-def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0):
-    """The :class:`~nif_cl.model.ModelConfig` (``proposed`` preset) of ``knobs``; a sized
-    table needs the ``voxels`` at ``knobs.resolution``."""
+def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1):
+    """The :class:`~nif_cl.model.ModelConfig` (``proposed`` preset, ``preset_version``) of
+    ``knobs``; a sized table needs the ``voxels`` at ``knobs.resolution``."""
     from ..nn.field import FieldConfig
+    from ..model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3, PRESET_VERSIONS
     from ..model.model import preset
+
+    if isinstance(preset_version, bool) or preset_version not in PRESET_VERSIONS:
+        raise ValueError(f"unknown preset version {preset_version!r}; versions: "
+                         f"{', '.join(map(str, PRESET_VERSIONS))}")
 
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
@@ -287,7 +292,13 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0):
             raise ValueError("a table sized to the occupied voxels needs the voxel grid")
         enc = sized_encoding(voxels, enc, max_load=max_load, headroom=knobs.table)
     fc = FieldConfig(encoding=enc, width=knobs.width, hidden_layers=knobs.hidden_layers)
-    return preset("proposed", resolution=knobs.resolution, field=fc,
+    # the knobs' field replaces the preset's, so the version's field changes go on it here
+    # (the parity rule, a ModelConfig field, comes from preset() itself)
+    if preset_version >= 2:
+        fc = fc.with_midpoints()
+    if preset_version >= 3:
+        fc = fc.with_albedo_priority(ALBEDO_PRIORITY_V3, floor=ALBEDO_FLOOR_V3)
+    return preset("proposed", preset_version, resolution=knobs.resolution, field=fc,
                   segments_per_query=knobs.segments_per_query)
 
 
@@ -447,7 +458,7 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
              train_config=None, eval_poses=3, eval_rays=4096, eval_seed=0, seed=0,
              start: Knobs | None = None, components=COMPONENTS, max_load=1.0,
              reference_resolution=32, include_default=False, queue=None,
-             progress=None, min_gain=0.1) -> AutosizeResult:
+             progress=None, min_gain=0.1, preset_version=1) -> AutosizeResult:
     """Smallest configuration meeting the targets on held-out poses (module docstring).
 
     ``mesh``: a :class:`~nif_cl.geometry.mesh.Mesh` in its own units; ``deformation``: a family.
@@ -459,6 +470,8 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
     :class:`~nif_cl.training.trainer.TrainConfig` for every trial (default
     :func:`default_train_config`).  ``components``: which of :data:`COMPONENTS` may grow.
     ``progress``: a callable taking a line of text (e.g. ``print``), or None.
+    ``preset_version``: the ``proposed`` preset's version every trial is built with
+    (:func:`nif_cl.model.config.preset`; 2 adds segment midpoints and the parity rule).
     """
     from .. import runtime
     from ..evaluation.evaluate import evaluate
@@ -502,13 +515,14 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
 
     def build(knobs):
         rest, tf, vox = scene.at(knobs.resolution)
-        cfg = knobs_to_config(knobs, vox, max_load)
+        cfg = knobs_to_config(knobs, vox, max_load, preset_version)
         return Model(rest, deformation, cfg, queue=q, seed=seed, normalize=False,
                      _voxels=vox, _transform=tf)
 
     def nbytes_of(knobs):
         rest, tf, vox = scene.at(knobs.resolution)
-        return config_nbytes(knobs_to_config(knobs, vox, max_load), rest.n_materials)
+        return config_nbytes(knobs_to_config(knobs, vox, max_load, preset_version),
+                             rest.n_materials)
 
     def run_trial(knobs, why, rnd):
         t0 = time.perf_counter()
@@ -688,9 +702,19 @@ def main(argv=None) -> int:
                     help="comma-separated components the search may grow")
     ap.add_argument("--no-default", action="store_true",
                     help="do not train the paper default for comparison")
+    ap.add_argument("--preset-version", type=int, default=1,
+                    help="the proposed preset's version of every trial (1, 2 or 3)")
+    ap.add_argument("--quickstart-recipe", action="store_true",
+                    help="train every trial as the quickstart does: a cosine learning-rate "
+                         "decay over the run and 35 %% secondary rays")
     ap.add_argument("--json", default=None, help="write the result here (atomic)")
     ap.add_argument("--save", default=None, help="save the chosen model file here")
     a = ap.parse_args(argv)
+    tcfg = default_train_config(a.steps, a.batch_size)
+    if a.quickstart_recipe:
+        tcfg = dataclasses.replace(tcfg, lr_schedule="cosine", dataset=dataclasses.replace(
+            tcfg.dataset, outside_fraction=0.45, secondary_fraction=0.35,
+            interior_fraction=0.2))
     mesh = data.load(a.mesh)
     key = {"skinning": "lbs", "wave": "sine_wave"}.get(a.deformation, a.deformation)
     if key not in deform.FAMILIES:
@@ -699,13 +723,14 @@ def main(argv=None) -> int:
     res = autosize(mesh, deform.FAMILIES[key](), a.target_normal_deg,
                    a.target_distance_voxels, a.target_hit_accuracy, max_trials=a.max_trials,
                    max_seconds=a.max_seconds, eval_poses=a.eval_poses, eval_rays=a.eval_rays,
-                   train_config=default_train_config(a.steps, a.batch_size),
+                   train_config=tcfg, preset_version=a.preset_version,
                    include_default=not a.no_default, progress=print,
                    components=tuple(c for c in a.components.split(",") if c))
     if a.json:
         d = res.to_dict()
         d.update(mesh=a.mesh, deformation=a.deformation, steps=a.steps,
-                 batch_size=a.batch_size)
+                 batch_size=a.batch_size, preset_version=a.preset_version,
+                 quickstart_recipe=bool(a.quickstart_recipe))
         write_json(d, Path(a.json))
         print(f"wrote {a.json}")
     if a.save:
