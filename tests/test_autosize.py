@@ -249,3 +249,23 @@ def test_autosize_cli_preset_version_and_quickstart_recipe(tmp_path):
     assert m.field.config.midpoints and m.config.parity_rule
     tc = m.training["train_config"]
     assert tc["lr_schedule"] == "cosine" and tc["dataset"]["secondary_fraction"] == 0.35
+
+
+def test_autosize_cli_resume_starts_from_the_earlier_pick(tmp_path):
+    """``--resume JSON`` starts the search at that result's knobs (the first trial is that
+    configuration); a file without knobs is a one-line error."""
+    import json
+
+    start = A.DEFAULT_START.replace(width=16, hidden_layers=3)
+    prev = tmp_path / "prev.json"
+    prev.write_text(json.dumps({"knobs": start.to_dict()}))
+    js = tmp_path / "a.json"
+    assert A.main(["--mesh", "teapot", "--steps", "10", "--batch-size", "512",
+                   "--max-trials", "1", "--eval-poses", "1", "--eval-rays", "256",
+                   "--no-default", "--resume", str(prev), "--json", str(js)]) == 0
+    d = json.loads(js.read_text())
+    assert d["trials"][0]["knobs"] == start.to_dict() and d["resumed_from"] == str(prev)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(SystemExit, match="not an autosize result"):
+        A.main(["--mesh", "teapot", "--resume", str(bad)])

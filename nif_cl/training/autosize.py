@@ -707,9 +707,20 @@ def main(argv=None) -> int:
     ap.add_argument("--quickstart-recipe", action="store_true",
                     help="train every trial as the quickstart does: a cosine learning-rate "
                          "decay over the run and 35 %% secondary rays")
+    ap.add_argument("--resume", default=None, metavar="JSON",
+                    help="start the search from the pick of an earlier --json result (its "
+                         "'knobs'), e.g. to continue one that ran out of trials")
     ap.add_argument("--json", default=None, help="write the result here (atomic)")
     ap.add_argument("--save", default=None, help="save the chosen model file here")
     a = ap.parse_args(argv)
+    start = None
+    if a.resume:
+        import json
+
+        try:
+            start = Knobs(**json.loads(Path(a.resume).read_text())["knobs"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SystemExit(f"--resume {a.resume}: not an autosize result with 'knobs' ({e})")
     tcfg = default_train_config(a.steps, a.batch_size)
     if a.quickstart_recipe:
         tcfg = dataclasses.replace(tcfg, lr_schedule="cosine", dataset=dataclasses.replace(
@@ -723,14 +734,14 @@ def main(argv=None) -> int:
     res = autosize(mesh, deform.FAMILIES[key](), a.target_normal_deg,
                    a.target_distance_voxels, a.target_hit_accuracy, max_trials=a.max_trials,
                    max_seconds=a.max_seconds, eval_poses=a.eval_poses, eval_rays=a.eval_rays,
-                   train_config=tcfg, preset_version=a.preset_version,
+                   train_config=tcfg, preset_version=a.preset_version, start=start,
                    include_default=not a.no_default, progress=print,
                    components=tuple(c for c in a.components.split(",") if c))
     if a.json:
         d = res.to_dict()
         d.update(mesh=a.mesh, deformation=a.deformation, steps=a.steps,
                  batch_size=a.batch_size, preset_version=a.preset_version,
-                 quickstart_recipe=bool(a.quickstart_recipe))
+                 quickstart_recipe=bool(a.quickstart_recipe), resumed_from=a.resume)
         write_json(d, Path(a.json))
         print(f"wrote {a.json}")
     if a.save:
