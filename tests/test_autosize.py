@@ -265,6 +265,14 @@ def test_autosize_cli_resume_starts_from_the_earlier_pick(tmp_path):
                    "--no-default", "--resume", str(prev), "--json", str(js)]) == 0
     d = json.loads(js.read_text())
     assert d["trials"][0]["knobs"] == start.to_dict() and d["resumed_from"] == str(prev)
+    # --max-bytes: no trial after the start is larger
+    js2 = tmp_path / "b.json"
+    assert A.main(["--mesh", "teapot", "--steps", "10", "--batch-size", "512",
+                   "--max-trials", "3", "--eval-poses", "1", "--eval-rays", "256",
+                   "--no-default", "--resume", str(prev), "--json", str(js2),
+                   "--max-bytes", str(d["trials"][0]["nbytes"])]) == 0
+    d2 = json.loads(js2.read_text())
+    assert all(t["nbytes"] <= d["trials"][0]["nbytes"] for t in d2["trials"])
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     with pytest.raises(SystemExit, match="not an autosize result"):

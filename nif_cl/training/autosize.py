@@ -696,6 +696,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=4096)
     ap.add_argument("--max-trials", type=int, default=24)
     ap.add_argument("--max-seconds", type=float, default=None)
+    ap.add_argument("--max-bytes", type=float, default=None,
+                    help="candidates larger than this many model bytes are not tried")
     ap.add_argument("--eval-poses", type=int, default=3)
     ap.add_argument("--eval-rays", type=int, default=4096)
     ap.add_argument("--components", default=",".join(COMPONENTS),
@@ -733,7 +735,8 @@ def main(argv=None) -> int:
                          f"families: {', '.join(deform.FAMILIES)}")
     res = autosize(mesh, deform.FAMILIES[key](), a.target_normal_deg,
                    a.target_distance_voxels, a.target_hit_accuracy, max_trials=a.max_trials,
-                   max_seconds=a.max_seconds, eval_poses=a.eval_poses, eval_rays=a.eval_rays,
+                   max_seconds=a.max_seconds, max_bytes=a.max_bytes,
+                   eval_poses=a.eval_poses, eval_rays=a.eval_rays,
                    train_config=tcfg, preset_version=a.preset_version, start=start,
                    include_default=not a.no_default, progress=print,
                    components=tuple(c for c in a.components.split(",") if c))
