@@ -113,11 +113,9 @@ def row_configs(name, resolution, steps):
         elif part == "mid":
             cfg = dataclasses.replace(cfg, field=cfg.field.with_midpoints())
         elif part.startswith("alb") and part[3:].replace(".", "", 1).isdigit():
-            # albedo task priority (LossConfig.task_priorities[3]), e.g. alb4
-            pr = list(cfg.field.loss.task_priorities)
-            pr[3] = float(part[3:])
-            loss = dataclasses.replace(cfg.field.loss, task_priorities=tuple(pr))
-            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, loss=loss))
+            # albedo task priority (LossConfig.task_priorities), e.g. alb4
+            cfg = dataclasses.replace(cfg, field=cfg.field.with_albedo_priority(
+                float(part[3:])))
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

@@ -29,7 +29,8 @@ from ..nn.loss import LossConfig
 from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
-__all__ = ["ALBEDO_FLOOR_V3", "ALBEDO_PRIORITY_V3", "PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset"]
+__all__ = ["ALBEDO_FLOOR_V3", "ALBEDO_PRIORITY_V3", "PRESETS", "PRESET_VERSIONS", "ModelConfig",
+           "preset", "versioned_field"]
 
 PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
 
@@ -142,8 +143,9 @@ class ModelConfig(Config):
 #: segment's midpoint (``FieldConfig.midpoints``) and, with K = 1, the run-parity rule
 #: (``ModelConfig.parity_rule``; docs/design.md §9, §13, §15); 3 version 2 with the albedo
 #: task's priority raised to :data:`ALBEDO_PRIORITY_V3` and its loss floored at
-#: :data:`ALBEDO_FLOOR_V3` (``LossConfig.task_priorities`` / ``loss_floors``, docs/design.md §12; read by the uncertainty weighting only, so the baselines' fixed
-#: weights are version 2's)
+#: :data:`ALBEDO_FLOOR_V3` (``LossConfig.task_priorities`` / ``loss_floors``, docs/design.md
+#: §12; read by the uncertainty weighting only, so the baselines' fixed weights are version
+#: 2's)
 PRESET_VERSIONS = (1, 2, 3)
 
 #: the albedo priority of preset version 3 (bench/ablation_accuracy.py rows ``alb2``..``alb4``)
@@ -151,6 +153,25 @@ ALBEDO_PRIORITY_V3 = 4.0
 #: the albedo loss floor of preset version 3 (``LossConfig.loss_floors``: an L1 of 0.01, ~40
 #: dB; keeps a one-colour mesh's albedo weight bounded)
 ALBEDO_FLOOR_V3 = 0.01
+
+
+def _check_version(version):
+    if isinstance(version, bool) or version not in PRESET_VERSIONS:
+        raise ValueError(f"unknown preset version {version!r}; versions: "
+                         f"{', '.join(map(str, PRESET_VERSIONS))}")
+
+
+def versioned_field(field: FieldConfig, version: int) -> FieldConfig:
+    """``field`` with the field changes of preset ``version`` (:data:`PRESET_VERSIONS`):
+    from 2 segment midpoints, from 3 the albedo's priority and loss floor.  :func:`preset`
+    applies it to the preset's own field; a caller that passes its own ``field=`` override
+    (e.g. :func:`nif_cl.training.autosize.knobs_to_config`) applies it to that one."""
+    _check_version(version)
+    if version >= 2:
+        field = field.with_midpoints()
+    if version >= 3:
+        field = field.with_albedo_priority(ALBEDO_PRIORITY_V3, floor=ALBEDO_FLOOR_V3)
+    return field
 
 
 def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
@@ -168,9 +189,7 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     the normals lose some accuracy; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
-    if isinstance(version, bool) or version not in PRESET_VERSIONS:
-        raise ValueError(f"unknown preset version {version!r}; versions: "
-                         f"{', '.join(map(str, PRESET_VERSIONS))}")
+    _check_version(version)
     if name == "proposed":
         base = ModelConfig(field=FieldConfig(), distance_space="rest", normal_space="rest",
                            static_pose=False, preset=name)
@@ -185,11 +204,8 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     bad = sorted(set(overrides) - {f.name for f in dataclasses.fields(ModelConfig)})
     if bad:
         raise ValueError(f"unknown ModelConfig field(s) {bad} in preset overrides")
+    base = dataclasses.replace(base, field=versioned_field(base.field, version))
     if version >= 2:
-        base = dataclasses.replace(base, field=base.field.with_midpoints())
-        if version >= 3:
-            base = dataclasses.replace(base, field=base.field.with_albedo_priority(
-                ALBEDO_PRIORITY_V3, floor=ALBEDO_FLOOR_V3))
         if "parity_rule" not in overrides:
             # the parity rule needs K = 1 windows: on wherever the overrides keep K = 1
             base = dataclasses.replace(

@@ -203,7 +203,7 @@ class LossConfig(Config):
                     multiplied by ``p_i``.  A constant factor on ``L_i`` alone cancels
                     once ``s_i`` has adapted (the learned weight is ``1 / (2 L_i)`` whatever
                     the factor); ``p_i`` does not: at the optimum the task's weight is
-                    ``p_i / (2 L_i)``.  Preset version 3 raises the albedo's to 8 (README
+                    ``p_i / (2 L_i)``.  Preset version 3 raises the albedo's to 4 (README
                     "Accuracy work").  Not read with ``weighting="fixed"``.
     loss_floors:    ``L_floor,i >= 0`` of ``weighting="uncertainty"``, in TASKS order
                     (default 0s: none, the paper's loss): the weight uses

@@ -153,8 +153,8 @@ def loss_and_grad(z, targets, labels, log_vars, net_cfg, loss_cfg, weights=None,
     active = sums > 0
     big_l = np.where(active, (wc * l).sum(0) / np.where(active, sums, 1.0), 0.0)
     if loss_cfg.weighting == "uncertainty":
-        prio = np.asarray(getattr(loss_cfg, "task_priorities", (1.0,) * 5), dtype=np.float64)
-        floor = np.asarray(getattr(loss_cfg, "loss_floors", (0.0,) * 5), dtype=np.float64)
+        prio = np.asarray(loss_cfg.task_priorities, dtype=np.float64)
+        floor = np.asarray(loss_cfg.loss_floors, dtype=np.float64)
         with np.errstate(divide="ignore"):
             s_min = np.where(floor > 0, np.log(2 * KIND * floor), -np.inf)
         se = np.maximum(s, s_min)           # below its floor s_i is constant: gradient 0

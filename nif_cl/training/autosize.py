@@ -275,12 +275,7 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1):
     """The :class:`~nif_cl.model.ModelConfig` (``proposed`` preset, ``preset_version``) of
     ``knobs``; a sized table needs the ``voxels`` at ``knobs.resolution``."""
     from ..nn.field import FieldConfig
-    from ..model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3, PRESET_VERSIONS
-    from ..model.model import preset
-
-    if isinstance(preset_version, bool) or preset_version not in PRESET_VERSIONS:
-        raise ValueError(f"unknown preset version {preset_version!r}; versions: "
-                         f"{', '.join(map(str, PRESET_VERSIONS))}")
+    from ..model.config import preset, versioned_field
 
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
@@ -294,10 +289,7 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1):
     fc = FieldConfig(encoding=enc, width=knobs.width, hidden_layers=knobs.hidden_layers)
     # the knobs' field replaces the preset's, so the version's field changes go on it here
     # (the parity rule, a ModelConfig field, comes from preset() itself)
-    if preset_version >= 2:
-        fc = fc.with_midpoints()
-    if preset_version >= 3:
-        fc = fc.with_albedo_priority(ALBEDO_PRIORITY_V3, floor=ALBEDO_FLOOR_V3)
+    fc = versioned_field(fc, preset_version)
     return preset("proposed", preset_version, resolution=knobs.resolution, field=fc,
                   segments_per_query=knobs.segments_per_query)
 
