@@ -32,6 +32,10 @@
  * QUERY_FORCE_FLOAT to take the float path on any device (tests).
  *
  * Network output columns (cl/mlp.cl): 0 p(hit), 1 distance, 2-4 normal, 5-7 albedo.
+ * query_decide takes a hit's albedo from columns 5-7 of row i of `alb_net` (stride
+ * alb_stride): the network's own output rows (alb_net = net) or, for a model with a separate
+ * albedo field (ModelConfig.albedo_field), that field's output rows for the same windows;
+ * alb_nonfinite[0] (its non-finite input count, or a zero) is added to counters[3].
  *
  * QUERY_PARITY (K = 1): the run-parity rule of nif_cl.rt.parity.  query_advance also writes
  * each window's w_pin / w_pout (the labels of the empty rest cells across its segment's
@@ -349,8 +353,8 @@ inline int q_rebuild(const int i, const int ray, const int nv, __global const fl
 }
 
 /* A hit (or a candidate) into the per-ray arrays T, N, A, M: t, with `shade` the normal,
- * the network's albedo (z[5..7]) and material. */
-inline void q_store(const int ray, const real t, const real nrm[3], __global const float *z,
+ * the albedo (za[5..7]: the window's albedo row) and material. */
+inline void q_store(const int ray, const real t, const real nrm[3], __global const float *za,
                     const int mat, const int shade, __global real *T, __global real *N,
                     __global float *A, __global int *M)
 {
@@ -358,7 +362,7 @@ inline void q_store(const int ray, const real t, const real nrm[3], __global con
     if (!shade) return;
     for (int a = 0; a < 3; ++a) {
         N[3 * ray + a] = nrm[a];
-        A[3 * ray + a] = z[5 + a];
+        A[3 * ray + a] = za[5 + a];
     }
     M[ray] = mat;
 }
@@ -380,14 +384,17 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
                            __global const int *w_pin, __global const int *w_pout,
                            __global int *pr_lab, __global float *pr_best,
                            __global real *cand_t, __global real *cand_n,
-                           __global float *cand_alb, __global int *cand_mat)
+                           __global float *cand_alb, __global int *cand_mat,
+                           __global const float *alb_net, const int alb_stride,
+                           __global const int *alb_nonfinite)
 {
     const int i = get_global_id(0);
-    if (i == 0) atomic_add(&counters[3], nonfinite[0]);
+    if (i == 0) atomic_add(&counters[3], nonfinite[0] + alb_nonfinite[0]);
     if (i >= m) return;
     const int ray = w_ray[i];
     const int nv = w_n[i];
     __global const float *z = net + (size_t)i * (size_t)net_stride;
+    __global const float *za = alb_net + (size_t)i * (size_t)alb_stride;
     real t, nrm[3] = {0, 0, 0};
     if (z[0] > QUERY_HIT_THRESHOLD) {
         /* decided; a hit past tmax (or before tmin) leaves the ray a miss */
@@ -395,7 +402,7 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
                        tmins, tmaxs, shade, R, corners, occ, &t, nrm))
             return;
         o_hit[ray] = 1;
-        q_store(ray, t, nrm, z, net_material[i], shade, o_t, o_normal, o_albedo, o_material);
+        q_store(ray, t, nrm, za, net_material[i], shade, o_t, o_normal, o_albedo, o_material);
         return;
     }
 #if QUERY_PARITY
@@ -406,7 +413,7 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
             q_rebuild(i, ray, nv, z, net_real, use_real, w_voxel, w_t0, w_t1, w_r0, w_r1,
                       tmins, tmaxs, shade, R, corners, occ, &t, nrm)) {
             pr_best[ray] = z[0];
-            q_store(ray, t, nrm, z, net_material[i], shade, cand_t, cand_n, cand_alb, cand_mat);
+            q_store(ray, t, nrm, za, net_material[i], shade, cand_t, cand_n, cand_alb, cand_mat);
         }
         if (pout >= 0) {
             const int L = pr_lab[ray];

@@ -33,7 +33,7 @@ import numpy as np
 
 #: ``train --preset-version`` choices: nif_cl.model.config.PRESET_VERSIONS (spelled out so
 #: that building the parser imports no OpenCL; tests/test_cli.py checks they agree)
-CLI_PRESET_VERSIONS = (1, 2, 3)
+CLI_PRESET_VERSIONS = (1, 2, 3, 4)
 
 # CLI deformation names -> nif_cl.geometry.deform.FAMILIES keys (the family names are accepted too)
 DEFORMATION_ALIASES = {
@@ -564,7 +564,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="1 (default): the preset as always; 2: also encode each segment's "
                         "midpoint (more accurate, ~1.1x the query time) and, with K = 1, "
                         "the run-parity hit rule; 3: version 2 with the albedo task's "
-                        "priority raised (learns textures; normals somewhat less accurate)")
+                        "priority raised (learns textures; normals somewhat less accurate); "
+                        "4: version 2 with a separate albedo field (learns textures without "
+                        "costing the geometry; a larger model, ~0.9x the query speed)")
     t.add_argument("--steps", type=_positive_int, default=2000)
     t.add_argument("--resolution", "-R", type=_positive_int, default=32)
     t.add_argument("--seed", type=_nonneg_int, default=0)

@@ -181,12 +181,13 @@ def test_committed_model_file_dicts_come_back_exactly():
     # FieldConfig.midpoints came later too: the old file loads with False (2 points a window)
     assert "midpoints" not in hdr["field_config"] and "midpoints" not in hdr["config"]["field"]
     assert "parity_rule" not in hdr["config"]         # came later: loads with False
+    assert "albedo_field" not in hdr["config"]        # came later: loads with None
     # LossConfig.task_priorities / loss_floors came later as well: the old file loads with
     # the paper's loss (priorities 1, no floors)
     assert "task_priorities" not in hdr["field_config"]["loss"]
     later_loss = {"task_priorities": [1.0] * 5, "loss_floors": [0.0] * 5}
     assert ModelConfig.from_dict(hdr["config"]).to_dict() == {
-        **hdr["config"], "hit_threshold": 0.5, "parity_rule": False,
+        **hdr["config"], "hit_threshold": 0.5, "parity_rule": False, "albedo_field": None,
         "field": {**hdr["config"]["field"], "midpoints": False,
                   "loss": {**hdr["config"]["field"]["loss"], **later_loss}}}
     assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == {

@@ -15,7 +15,8 @@ from nif_cl.geometry import deform
 from nif_cl.training.dataset import DatasetConfig, linearized_first_hit, sample_rays, deformed_bounds
 from nif_cl.geometry.grid import InvertedVoxelsError
 from nif_cl.rt.ground_truth import GroundTruth
-from nif_cl.model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3
+from nif_cl.model.config import (ALBEDO_FIELD_LOSS, ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,
+                                 DEFAULT_ALBEDO_FIELD)
 from nif_cl.model.model import (FORMAT_VERSION, PRESETS, Model, ModelConfig, ModelFileError,
                           preset)
 from nif_cl.rt.trace import TriangleTracer
@@ -270,7 +271,22 @@ def test_presets_and_config_round_trip():
         assert dataclasses.replace(v3, field=v3.field.with_albedo_priority(1.0, 0.0)) == v2
         assert ModelConfig.from_json(v3.to_json()) == v3
     assert ALBEDO_PRIORITY_V3 > 1.0 and ALBEDO_FLOOR_V3 > 0.0
-    for bad in (0, 4, True, "2"):
+    # version 4: version 2 with a separate albedo field (proposed; the baselines: version 2)
+    for name in PRESETS:
+        v2, v4 = preset(name, 2), preset(name, 4)
+        if name == "proposed":
+            assert v4.albedo_field == DEFAULT_ALBEDO_FIELD
+            assert dataclasses.replace(v4, albedo_field=None) == v2
+            assert ModelConfig.from_json(v4.to_json()) == v4
+            a = preset(name, 4, segments_per_query=2).resolved_albedo_field()
+            assert (a.n_points, a.n_flags, a.n_materials, a.midpoints) == (4, 2, 1, True)
+            assert a.loss == ALBEDO_FIELD_LOSS and a.resolved_network().n_in == a.n_in
+        else:
+            assert v4 == v2 and v4.albedo_field is None
+        assert v2.albedo_field is None and v2.resolved_albedo_field() is None
+    with pytest.raises(ValueError, match="albedo_field must be a FieldConfig"):
+        preset("proposed", albedo_field={"width": 32})
+    for bad in (0, 5, True, "2"):
         with pytest.raises(ValueError, match="unknown preset version"):
             preset("proposed", version=bad)
     with pytest.raises(ValueError, match="unknown preset"):

@@ -29,14 +29,28 @@ from ..nn.loss import LossConfig
 from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
-__all__ = ["ALBEDO_FLOOR_V3", "ALBEDO_PRIORITY_V3", "PRESETS", "PRESET_VERSIONS", "ModelConfig",
-           "preset", "versioned_field"]
+__all__ = ["ALBEDO_FIELD_LOSS", "ALBEDO_FLOOR_V3", "ALBEDO_PRIORITY_V3", "DEFAULT_ALBEDO_FIELD",
+           "PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset", "versioned_field"]
 
 PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
 
 
 def _is_int(v):
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+#: the loss of an albedo field (:attr:`ModelConfig.albedo_field`): the albedo L1 alone, on
+#: the hit samples (fixed weights; the other heads get no gradient and are never read)
+ALBEDO_FIELD_LOSS = LossConfig(weighting="fixed", fixed_weights=(0.0, 0.0, 0.0, 1.0, 0.0))
+
+#: the albedo field of preset version 4: grid-only encoding of the window's points, three
+#: levels 64 / 128 / 256 of 2 features in 2^15-entry tables (786 KB), two hidden layers of
+#: 64 (24 KB).  On the default scene (twist, 2000 x 8192) 2^14-entry tables gave 24.0 dB
+#: albedo PSNR, 2^15 25.3 dB; one hidden layer of 32 with 2^14 tables 23.3 dB.
+DEFAULT_ALBEDO_FIELD = FieldConfig(
+    encoding=EncodingConfig(n_frequencies=0, n_levels=3, base_resolution=64,
+                            n_features_per_level=2, log2_hashmap_size=15),
+    width=64, hidden_layers=2, loss=ALBEDO_FIELD_LOSS)
 
 
 @dataclass(frozen=True)
@@ -64,6 +78,17 @@ class ModelConfig(Config):
                          (or back) through occupied voxels is decided in them by their best
                          window even below the threshold (default False; files without it
                          load with False).
+    albedo_field:        None (default): the albedo comes from the field's albedo head.  A
+                         :class:`~nif_cl.nn.field.FieldConfig`: a second, separate field
+                         answers the albedo from the same window inputs as the field, so the
+                         texture does not compete with the geometry for the main network's
+                         capacity; :meth:`resolved_albedo_field` gives it the field's
+                         ``n_points``, ``n_flags`` and ``midpoints``, ``n_materials = 1`` and
+                         the loss :data:`ALBEDO_FIELD_LOSS`.  Trained beside the main field on
+                         the pool's hit samples (:func:`nif_cl.training.trainer.train`); in a
+                         shaded query every window is also inferred by it and a hit takes its
+                         albedo from its window's row.  :data:`DEFAULT_ALBEDO_FIELD` is
+                         preset version 4's.  Files without it load with None.
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``field`` nests as the
     FieldConfig's dict).
@@ -79,6 +104,7 @@ class ModelConfig(Config):
     max_segments: int = 32
     hit_threshold: float = 0.5
     parity_rule: bool = False
+    albedo_field: FieldConfig | None = None
 
     def __post_init__(self):
         if not _is_int(self.resolution) or not 3 <= int(self.resolution) <= 1024:
@@ -118,6 +144,11 @@ class ModelConfig(Config):
         if self.parity_rule and int(self.segments_per_query) != 1:
             raise ValueError(f"ModelConfig.parity_rule needs segments_per_query = 1, got "
                              f"{self.segments_per_query}")
+        if self.albedo_field is not None:
+            if not isinstance(self.albedo_field, FieldConfig):
+                raise ValueError(f"ModelConfig.albedo_field must be a FieldConfig or None, got "
+                                 f"{type(self.albedo_field).__name__}")
+            self.resolved_albedo_field()   # raises ValueError on any inconsistency
         if self.preset is not None and self.preset not in PRESETS:
             raise ValueError(f"ModelConfig.preset must be one of {PRESETS} or None, got "
                              f"{self.preset!r}")
@@ -138,6 +169,23 @@ class ModelConfig(Config):
             f = dataclasses.replace(f, network=net)
         return f
 
+    def resolved_albedo_field(self) -> FieldConfig | None:
+        """The albedo field actually built (None without one): :attr:`albedo_field` with the
+        main field's ``n_points = 2K``, ``n_flags = K`` and ``midpoints``, ``n_materials =
+        1`` and the loss :data:`ALBEDO_FIELD_LOSS` (a given network's ``n_in`` /
+        ``n_materials`` follow)."""
+        a = self.albedo_field
+        if a is None:
+            return None
+        K = self.K
+        f = dataclasses.replace(a, n_points=2 * K, n_flags=K, n_materials=1,
+                                midpoints=self.field.midpoints, loss=ALBEDO_FIELD_LOSS,
+                                network=None)
+        if a.network is not None:
+            f = dataclasses.replace(f, network=dataclasses.replace(a.network, n_in=f.n_in,
+                                                                   n_materials=1))
+        return f
+
 
 #: preset versions: 1 the paper's inputs (2 points a segment) and decision; 2 also each
 #: segment's midpoint (``FieldConfig.midpoints``) and, with K = 1, the run-parity rule
@@ -145,8 +193,10 @@ class ModelConfig(Config):
 #: task's priority raised to :data:`ALBEDO_PRIORITY_V3` and its loss floored at
 #: :data:`ALBEDO_FLOOR_V3` (``LossConfig.task_priorities`` / ``loss_floors``, docs/design.md
 #: §12; read by the uncertainty weighting only, so the baselines' fixed weights are version
-#: 2's)
-PRESET_VERSIONS = (1, 2, 3)
+#: 2's); 4 version 2 with a separate albedo field (:data:`DEFAULT_ALBEDO_FIELD`,
+#: ``ModelConfig.albedo_field``; ``proposed`` only: the baselines stay the papers' one
+#: network, so for them version 4 is version 2)
+PRESET_VERSIONS = (1, 2, 3, 4)
 
 #: the albedo priority of preset version 3 (bench/ablation_accuracy.py rows ``alb2``..``alb4``)
 ALBEDO_PRIORITY_V3 = 4.0
@@ -163,13 +213,14 @@ def _check_version(version):
 
 def versioned_field(field: FieldConfig, version: int) -> FieldConfig:
     """``field`` with the field changes of preset ``version`` (:data:`PRESET_VERSIONS`):
-    from 2 segment midpoints, from 3 the albedo's priority and loss floor.  :func:`preset`
+    from 2 segment midpoints, in 3 the albedo's priority and loss floor (version 4 is
+    version 2's field: its albedo is a separate field, :func:`preset`).  :func:`preset`
     applies it to the preset's own field; a caller that passes its own ``field=`` override
     (e.g. :func:`nif_cl.training.autosize.knobs_to_config`) applies it to that one."""
     _check_version(version)
     if version >= 2:
         field = field.with_midpoints()
-    if version >= 3:
+    if version == 3:
         field = field.with_albedo_priority(ALBEDO_PRIORITY_V3, floor=ALBEDO_FLOOR_V3)
     return field
 
@@ -186,7 +237,9 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     with the albedo task's priority :data:`ALBEDO_PRIORITY_V3` and loss floor
     :data:`ALBEDO_FLOOR_V3` in the uncertainty weighting (``LossConfig.task_priorities``,
     ``loss_floors``: with priority 1 the default scene's checker texture is not learned;
-    the normals lose some accuracy; README "Accuracy work")."""
+    the normals lose some accuracy; README "Accuracy work"); 4 version 2 with a separate
+    albedo field for ``proposed`` (``albedo_field`` = :data:`DEFAULT_ALBEDO_FIELD`: the
+    texture is learned without taking the geometry's capacity; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     _check_version(version)
@@ -210,4 +263,6 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
             # the parity rule needs K = 1 windows: on wherever the overrides keep K = 1
             base = dataclasses.replace(
                 base, parity_rule=int(overrides.get("segments_per_query", 1)) == 1)
+    if version >= 4 and name == "proposed" and "albedo_field" not in overrides:
+        base = dataclasses.replace(base, albedo_field=DEFAULT_ALBEDO_FIELD)
     return dataclasses.replace(base, **overrides)

@@ -11,7 +11,11 @@ One file, little-endian::
 The header holds the format version, the model and field configs, the deformation family
 (``Deformation.to_json``), the voxel occupancy (``np.packbits``, base64), the number and
 names of materials, the mesh normalization (``NormalizeTransform``), the parameter layout
-and optional training info.  It is written atomically (temp file + ``os.replace``).  Loading
+and optional training info.  A model with a separate albedo field
+(``ModelConfig.albedo_field``) stores that field's parameters after the main field's: the
+header's ``params.count`` counts both, ``params.layout`` is the main field's and
+``albedo_params`` (``count``, ``layout``, ``field_config``) the albedo field's; files
+without ``albedo_params`` are models without one.  It is written atomically (temp file + ``os.replace``).  Loading
 checks, in order: size, magic, format version, declared sizes, checksum, then that the
 configs rebuild a network with exactly the stored parameter layout; any failure raises
 :class:`ModelFileError` (a ``ValueError``) saying what is wrong.
@@ -70,7 +74,8 @@ def invalid_header(name, exc) -> ModelFileError:
 def _header(model) -> dict:
     """The header of ``model``'s file (a JSON-able dict; module docstring)."""
     vx = model.voxels
-    return {
+    af = getattr(model, "albedo_field", None)
+    hdr = {
         "format": "nif_cl.Model",
         "format_version": FORMAT_VERSION,
         "config": model.config.to_dict(),
@@ -87,16 +92,24 @@ def _header(model) -> dict:
                    "occupancy_bits": base64.b64encode(
                        np.packbits(vx.occupancy.ravel()).tobytes()).decode("ascii")},
         "params": {"dtype": "float32", "byteorder": "little",
-                   "count": int(model.field.buffer_size),
+                   "count": int(model.field.buffer_size) + (
+                       0 if af is None else int(af.buffer_size)),
                    "layout": model.field.layout.to_dict()},
         "training": _jsonable(model.training),
     }
+    if af is not None:
+        hdr["albedo_params"] = {"count": int(af.buffer_size), "layout": af.layout.to_dict(),
+                                "field_config": model.albedo_field_config.to_dict()}
+    return hdr
 
 
 def to_bytes(model) -> bytes:
     """The bytes of ``model``'s file (module docstring)."""
     header = json.dumps(_header(model), sort_keys=True).encode("utf-8")
-    params = np.ascontiguousarray(model.field.get_params(), dtype="<f4").tobytes()
+    parts = [model.field.get_params()]
+    if getattr(model, "albedo_field", None) is not None:
+        parts.append(model.albedo_field.get_params())
+    params = np.ascontiguousarray(np.concatenate(parts), dtype="<f4").tobytes()
     body = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header)) + header + params
     return body + hashlib.sha256(body).digest()
 
@@ -152,7 +165,9 @@ class ModelFile:
     (float32), and the parts a :class:`~nif_cl.model.Model` is built from: ``config``,
     ``deformation``, ``transform``, ``voxels``, ``n_materials``, ``material_names`` (None:
     the default names), ``seed``, ``training`` (dict or None) and the stored parameter
-    ``layout`` (equal to the one the configs imply)."""
+    ``layout`` (equal to the one the configs imply); with an albedo field its
+    ``albedo_params`` and ``albedo_layout`` (else None), ``params`` then the main field's
+    alone."""
 
     header: dict
     params: np.ndarray
@@ -165,6 +180,8 @@ class ModelFile:
     seed: int
     training: dict | None
     layout: ParameterLayout
+    albedo_params: np.ndarray | None = None
+    albedo_layout: ParameterLayout | None = None
 
 
 def decode(data: bytes, name="model") -> ModelFile:
@@ -267,10 +284,40 @@ def decode(data: bytes, name="model") -> ModelFile:
                                                        "params.layout"))
         field_config = config.resolved_field(n_mat)
         layout = implied_layout(field_config)
+        ah = hdr.get("albedo_params")
+        albedo_config = config.resolved_albedo_field()
+        albedo_layout = None
+        if ah is not None:
+            need(ah, dict, "albedo_params")
+            a_count = need(ah["count"], int, "albedo_params.count")
+            stored_albedo = FieldConfig.from_dict(need(ah["field_config"], dict,
+                                                       "albedo_params.field_config"))
+            albedo_layout = ParameterLayout.from_dict(need(ah["layout"], dict,
+                                                           "albedo_params.layout"))
+            if albedo_config is None:
+                raise ModelFileError(f"{name}: the file holds albedo-field parameters but "
+                                     "its config has no albedo field")
+            if stored_albedo != albedo_config:
+                raise ModelFileError(f"{name}: the stored albedo field config does not match "
+                                     "the one this nif_cl builds from the model config")
+            if implied_layout(albedo_config) != albedo_layout or \
+                    albedo_layout.n_params != a_count:
+                raise ModelFileError(f"{name}: the albedo field's stored layout does not "
+                                     "match the albedo field this config builds")
+        elif albedo_config is not None:
+            raise ModelFileError(f"{name}: the config has an albedo field but the file holds "
+                                 "no albedo_params")
     except ModelFileError:
         raise
     except HEADER_ERRORS as exc:
         raise invalid_header(name, exc) from None
+    albedo_params = None
+    if albedo_layout is not None:
+        if albedo_layout.n_params > params.size:
+            raise ModelFileError(f"{name}: the albedo field's {albedo_layout.n_params} floats "
+                                 f"exceed the {params.size} stored")
+        albedo_params = params[params.size - albedo_layout.n_params:]
+        params = params[:params.size - albedo_layout.n_params]
     # check the declared network against the stored floats BEFORE building it
     if field_config != stored_field:
         raise ModelFileError(f"{name}: the stored field config does not match the one this "
@@ -303,7 +350,8 @@ def decode(data: bytes, name="model") -> ModelFile:
     return ModelFile(header=hdr, params=params, config=config, deformation=deformation,
                      transform=transform, voxels=voxels, n_materials=n_mat,
                      material_names=names, seed=seed, training=training,
-                     layout=stored_layout)
+                     layout=stored_layout, albedo_params=albedo_params,
+                     albedo_layout=albedo_layout)
 
 
 def _parse(data: bytes, name: str, file_size=None):

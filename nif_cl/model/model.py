@@ -11,7 +11,9 @@ window by window — segments ``0..K-1``, then ``K..2K-1`` for the rays that got
 until its occlusion probability exceeds 0.5 or the ray's segments run out.  A hit's ``t`` is rebuilt
 from the predicted distance (``Windows.reconstruct``, ``distance_space``), its normal from the
 predicted one (``deformed_normals``, ``normal_space``: rest normals go through ``J^{-T}`` of
-the voxel in the pose), albedo and material come from their heads.  Rays are processed in
+the voxel in the pose), albedo and material come from their heads (the albedo from the
+separate albedo field's answer for the hit's window when ``ModelConfig.albedo_field`` is
+set).  Rays are processed in
 chunks (``chunk``, default: what fits the query engine's 256 MiB pool, at most 262 144 rays:
 ``QueryEngine.default_chunk``), so a 4K image (8.3 M rays) never holds more than one chunk's
 state.  Rays may start inside the grid (secondary and shadow rays).  Hits count in
@@ -137,6 +139,11 @@ class Model:
             raise ValueError("the mesh occupies no voxel")
         self.field_config = self.config.resolved_field(self.n_materials)
         self.field = NeuralField(self.field_config, self.queue, seed=self.seed)
+        #: the separate albedo field (ModelConfig.albedo_field), or None
+        self.albedo_field_config = self.config.resolved_albedo_field()
+        self.albedo_field = (None if self.albedo_field_config is None else
+                             NeuralField(self.albedo_field_config, self.queue,
+                                         seed=self.seed + 1))
         self.training = {}
         self._traverser = None
         self._pose = None
@@ -355,9 +362,10 @@ class Model:
         cfg = self.config
         if e is None or e.traverser is not tr or e.field is not self.field or \
                 e.hit_threshold != float(np.float32(cfg.hit_threshold)) or \
-                e.parity != cfg.parity_rule:
+                e.parity != cfg.parity_rule or e.albedo_field is not self.albedo_field:
             e = QueryEngine(tr, self.field, self.K, cfg.distance_space, cfg.normal_space,
-                            hit_threshold=cfg.hit_threshold, parity=cfg.parity_rule)
+                            hit_threshold=cfg.hit_threshold, parity=cfg.parity_rule,
+                            albedo_field=self.albedo_field)
             self._engine = e
         return e
 
@@ -410,8 +418,11 @@ class Model:
         return int(sum(self.nbytes_breakdown().values()))
 
     def nbytes_breakdown(self) -> dict:
-        """``{"hash_grid", "mlp", "loss", "occupancy"}`` bytes (occupancy: 1 bit a voxel)."""
+        """``{"hash_grid", "mlp", "loss", "occupancy"}`` bytes (occupancy: 1 bit a voxel),
+        and ``"albedo_field"`` (all its parameters) when the model has one."""
         b = dict(self.field.nbytes_breakdown())
+        if self.albedo_field is not None:
+            b["albedo_field"] = int(self.albedo_field.nbytes)
         b["occupancy"] = int((self.resolution ** 3 + 7) // 8)
         return b
 
@@ -452,6 +463,10 @@ class Model:
             "n_in": int(fc.n_in),
             "encoding": fc.encoding.to_dict(),
             "network": fc.resolved_network().to_dict(),
+            "albedo_field": (None if self.albedo_field is None else
+                             {"n_params": int(self.albedo_field.n_params),
+                              "encoding": self.albedo_field_config.encoding.to_dict(),
+                              "network": self.albedo_field_config.resolved_network().to_dict()}),
             "nbytes": self.nbytes,
             "nbytes_breakdown": self.nbytes_breakdown(),
             "has_mesh": self.mesh is not None,
@@ -505,5 +520,15 @@ class Model:
             raise ModelFileError(f"{name}: the parameters ({params.size} floats) do not match "
                                  f"the network this config builds ({model.field.buffer_size})")
         model.field.set_params(params)
+        if model.albedo_field is not None:
+            ap = f.albedo_params
+            if ap is None or model.albedo_field.layout != f.albedo_layout or \
+                    model.albedo_field.buffer_size != ap.size:
+                raise ModelFileError(f"{name}: the albedo field's parameters do not match the "
+                                     "albedo field this config builds")
+            model.albedo_field.set_params(ap)
+        elif f.albedo_params is not None:
+            raise ModelFileError(f"{name}: the file holds albedo-field parameters but its "
+                                 "config has no albedo field")
         model.training = dict(f.training or {})
         return model

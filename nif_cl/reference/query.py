@@ -17,6 +17,9 @@ rule, in the engine's order: a window whose segment enters from an empty cell st
 in ``(tmin, tmax)`` and whose ``p(hit)`` (float32) beats the run's best becomes its
 candidate; a window whose segment leaves into an empty cell of the other label decides the
 ray with the run's candidate, any exit into an empty cell ends the run.
+
+``albedo_field`` (a second field with the same window inputs, ``ModelConfig.albedo_field``):
+a hit's albedo is that field's answer for the hit's window (``infer`` on the same rows).
 """
 from __future__ import annotations
 
@@ -28,7 +31,8 @@ __all__ = ["query_windows"]
 
 
 def query_windows(traverser, field, K, distance_space, normal_space, origins, directions,
-                  tmin, tmax, shade=True, hit_threshold=0.5, parity=False):
+                  tmin, tmax, shade=True, hit_threshold=0.5, parity=False,
+                  albedo_field=None):
     """Closest hits (``shade``: with normal, albedo, material) of unit-direction rays in the
     traverser's one pose, by the host-window path (module docstring).  Returns the arrays of
     :meth:`nif_cl.model.query.QueryEngine.run` plus ``guard (n,) bool`` (rays the traversal's step
@@ -66,6 +70,8 @@ def query_windows(traverser, field, K, distance_space, normal_space, origins, di
             wnd = Windows.from_segments(seg, rays, w * K, K)
             pts, pv, flags = wnd.inputs()
             r = field.infer(pts, pv, flags)
+            if shade and albedo_field is not None:
+                r = dict(r, albedo=albedo_field.infer(pts, pv, flags)["albedo"])
             # the float32 probability against the float32 threshold, as the kernel compares
             p32 = np.asarray(r["hit_probability"], np.float32)
             hw = p32 > np.float32(hit_threshold)

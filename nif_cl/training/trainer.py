@@ -52,6 +52,15 @@ checkpoints and a divergence guard (issue 5 "Trainer").
   ``max_recoveries`` restores :class:`TrainingDivergedError` is raised.  The field itself
   never applies a non-finite Adam update (its device guard skips such steps), so a restore
   is only needed when the parameters went bad some other way or the loss stays bad.
+* **Albedo field** (``ModelConfig.albedo_field``, preset version 4): every step also trains
+  the model's separate albedo field, after the main field's step, on ``batch_size`` hit
+  samples of the pool (the same window rows the main field sees) drawn uniformly with
+  replacement from another stream (``default_rng(SeedSequence([seed, ALBEDO_STREAM]))``, so
+  the main field's batches, and so its parameters, are those of the same run without the
+  albedo field).  The cosine
+  schedule applies to both fields, ``learning_rate`` to the main field only; weight
+  averaging (``ema_decay``) averages the main field only; the divergence guard snapshots,
+  checks and restores both.  The history's ``L_albedo_field`` is its step's albedo L1.
 * **Progress**: a tqdm bar with the loss, the task terms and the learned ``s_i``.
 * ``callback(step, model, entry)`` after every step (``entry``: that step's history dict);
   it may modify the model (tests inject a NaN that way); returning ``False`` stops training.
@@ -73,13 +82,15 @@ from ..config import Config
 from .dataset import (DatasetConfig, SampleGenerator, deformed_bounds, kind_counts,
                       linearized_first_hit, sample_poses, sample_rays)
 from ..rt.ground_truth import GroundTruth
-from ..nn.loss import TASKS, Loss, check_targets
+from ..nn.loss import TARGET_SLICES, TASKS, Loss, check_targets
 from ..rt.traverse import Traverser
 
-__all__ = ["TrainConfig", "TrainReport", "train", "TrainingDivergedError",
+__all__ = ["ALBEDO_STREAM", "TrainConfig", "TrainReport", "train", "TrainingDivergedError",
            "VALIDATION_STREAM", "hard_scores", "validate"]
 
 VALIDATION_STREAM = 0x7A11_DA7E
+#: the seed stream of the albedo field's batches (module docstring, "Albedo field")
+ALBEDO_STREAM = 0xA1BE_D0
 
 
 #: Largest sizes :class:`TrainConfig` accepts (memory is allocated in proportion to them).
@@ -388,16 +399,22 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
     cfg = config
     t_wall = time.perf_counter()
     field = model.field
+    afield = getattr(model, "albedo_field", None)
     q = model.queue
     report = TrainReport(device=runtime.device_name(q))
     if cfg.learning_rate is not None:
         field.set_learning_rate(float(cfg.learning_rate))
     if cfg.lr_schedule == "cosine" and cfg.steps > 0:
-        opt = field.config.optimizer
-        total = int(field.step) + int(cfg.steps)
-        field.set_optimizer(dataclasses.replace(
-            opt, schedule="cosine", total_steps=max(total, int(opt.warmup_steps) + 1)))
+        for f in (field, afield):
+            if f is None:
+                continue
+            opt = f.config.optimizer
+            total = int(f.step) + int(cfg.steps)
+            f.set_optimizer(dataclasses.replace(
+                opt, schedule="cosine", total_steps=max(total, int(opt.warmup_steps) + 1)))
     rng = np.random.default_rng(int(cfg.seed))
+    arng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), ALBEDO_STREAM]))
+    apool = {}
     gen = SampleGenerator(model, cfg.dataset)
     fam = model.deformation
 
@@ -419,6 +436,8 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
             thetas, _ = sample_poses(fam, cfg.dataset.poses_per_chunk, rng, gen.traverser)
         s = gen.generate(thetas, cfg.dataset.rays_per_chunk, rng)
         pool = _Pool(s, model.n_materials, rng)
+        if afield is not None:
+            apool["hits"] = np.flatnonzero(pool.targets[:, TARGET_SLICES["hit"]] > 0.5)
         if hard is not None:
             sc = hard_scores(field, pool.points, pool.valid, pool.flags, pool.targets)
             k = int(round(cfg.hard_quantile * pool.n))
@@ -440,13 +459,19 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
         report.validate_s += time.perf_counter() - t
 
     def params_finite():
-        return bool(np.isfinite(field.get_params()).all())
+        return bool(np.isfinite(field.get_params()).all()) and \
+            (afield is None or bool(np.isfinite(afield.get_params()).all()))
 
     def snapshot(step):
         st = field.state_dict()
         if not np.isfinite(st["params"]).all():
             return False
-        snap["state"], snap["step"] = st, step
+        ast = None
+        if afield is not None:
+            ast = afield.state_dict()
+            if not np.isfinite(ast["params"]).all():
+                return False
+        snap["state"], snap["albedo_state"], snap["step"] = st, ast, step
         return True
 
     def recover(step, reason):
@@ -459,6 +484,10 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
             ema[:] = snap["state"]["params"]
         lr = field.config.optimizer.learning_rate * cfg.divergence_lr_factor
         field.set_learning_rate(lr)
+        if afield is not None:
+            afield.load_state_dict(snap["albedo_state"])
+            afield.set_learning_rate(afield.config.optimizer.learning_rate *
+                                     cfg.divergence_lr_factor)
         msg = (f"nif_cl.train: {reason} at step {step}: restored the parameters of step "
                f"{snap['step']} and lowered the learning rate to {lr:g}")
         report.recoveries.append({"step": int(step), "reason": reason,
@@ -496,6 +525,13 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
             ts = time.perf_counter()
             lr = field.learning_rate
             buf = field.enqueue_train_step(*[cla.to_device(q, a) for a in arrs])
+            aterms = None
+            if afield is not None and apool["hits"].size:
+                ai = apool["hits"][arng.integers(0, apool["hits"].size, B)]
+                aterms = Loss.read(afield.enqueue_train_step(
+                    cla.to_device(q, pool.points[ai]), cla.to_device(q, pool.valid[ai]),
+                    cla.to_device(q, pool.flags[ai]), cla.to_device(q, pool.targets[ai]),
+                    cla.to_device(q, np.zeros(B, np.int32))))
             terms = Loss.read(buf)
             s = _read_log_vars(field)
             report.train_s += time.perf_counter() - ts
@@ -505,9 +541,14 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
                 ema *= d
                 ema += (1.0 - d) * field.get_params()
             entry = _entry(step, terms, s, lr)
+            if aterms is not None:
+                entry["L_albedo_field"] = float(aterms.L["albedo"])
+                entry["finite"] = entry["finite"] and bool(aterms.finite)
             report.history.append(entry)
             if not terms.finite:
                 recover(step, f"non-finite loss ({terms.total})")
+            elif aterms is not None and not aterms.finite:
+                recover(step, f"non-finite albedo-field loss ({aterms.total})")
             elif cfg.loss_limit is not None and abs(terms.total) > cfg.loss_limit:
                 recover(step, f"loss {terms.total:.3g} above loss_limit {cfg.loss_limit:g}")
             if callback is not None and callback(step, model, entry) is False:
