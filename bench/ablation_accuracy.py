@@ -44,6 +44,12 @@ Rows (``--rows``):
 * ``alb2``, ``alb3``, ``alb4``: the albedo task's priority in the uncertainty weighting
   (``LossConfig.task_priorities[3]``) 2, 3, 4 instead of 1: at the learned ``s_i`` its
   weight is ``p / (2 L)``, and with ``p = 1`` the checker texture is not learned.
+* ``afield``: a separate albedo field (``ModelConfig.albedo_field`` =
+  ``DEFAULT_ALBEDO_FIELD``, preset version 4's; with ``cosine`` its learning rate decays
+  too): the main field is the row without it, bit for bit, and the albedo comes from the
+  second field.
+* ``T15``: the main field's tables at 2^15 entries instead of 2^16 (with ``afield``: about
+  the default model's bytes in all).
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -69,6 +75,7 @@ from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import metrics  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.evaluation import render  # noqa: E402
+from nif_cl.model.config import DEFAULT_ALBEDO_FIELD  # noqa: E402
 from nif_cl.model.model import Model, preset  # noqa: E402
 from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
 from nif_cl.rt.trace import trace_reference  # noqa: E402
@@ -81,7 +88,8 @@ EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+tangent", "cosine+tangent50", "cosine+grazing+inside",
               "cosine+grazing+hard", "cosine+grazing+hard25", "cosine+grazing+ema", "ema",
               "cosine+grazing+mid", "cosine+mid", "cosine+grazing+mid+alb2",
-              "cosine+grazing+mid+alb3", "cosine+grazing+mid+alb4")
+              "cosine+grazing+mid+alb3", "cosine+grazing+mid+alb4",
+              "cosine+grazing+mid+afield", "cosine+grazing+mid+afield+T15")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -116,6 +124,15 @@ def row_configs(name, resolution, steps):
             # albedo task priority (LossConfig.task_priorities), e.g. alb4
             cfg = dataclasses.replace(cfg, field=cfg.field.with_albedo_priority(
                 float(part[3:])))
+        elif part == "afield":
+            af = DEFAULT_ALBEDO_FIELD
+            if "cosine" in parts:
+                af = dataclasses.replace(af, optimizer=dataclasses.replace(
+                    af.optimizer, schedule="cosine", total_steps=steps))
+            cfg = dataclasses.replace(cfg, albedo_field=af)
+        elif part == "T15":
+            enc = dataclasses.replace(cfg.field.encoding, log2_hashmap_size=15)
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
         elif part == "L4T15":
             enc = dataclasses.replace(cfg.field.encoding, n_levels=4, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

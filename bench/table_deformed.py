@@ -48,7 +48,8 @@ from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_head
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
-from nif_cl.model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3  # noqa: E402
+from nif_cl.model.config import (ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,  # noqa: E402
+                              DEFAULT_ALBEDO_FIELD)
 from nif_cl.model.model import PRESETS  # noqa: E402
 from nif_cl.evaluation.render import render, render_reference  # noqa: E402
 
@@ -70,7 +71,7 @@ def parse_args(argv=None):
     p.add_argument("--rays", type=int, default=None, help="rays per held-out pose")
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4", "v5"), default="v1",
+    p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4", "v5", "v6"), default="v1",
                    help="training recipe for every preset: v1 (default) the constant rate and "
                         "default ray mix of the earlier tables; v2 a cosine learning-rate decay "
                         "over the run and 35 %% secondary rays (from "
@@ -83,7 +84,9 @@ def parse_args(argv=None):
                         "recipe and budget (bench/results/table_deformed_v4.json); v5 v4 "
                         "with preset version 3 (the albedo task's priority raised; the "
                         "baselines' fixed weights do not read it, so their models are v4's: "
-                        "the same cache entries)."
+                        "the same cache entries); v6 v4 with preset version 4 for proposed "
+                        "(a separate albedo field, DEFAULT_ALBEDO_FIELD; its main field is "
+                        "v4's; the baselines are v4's)."
                         " Other recipes than v1 write their triptychs to triptychs_<recipe>/")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
@@ -135,7 +138,7 @@ def main(argv=None) -> int:
     R = int(cfg["resolution"])
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    if cfg["recipe"] in ("v2", "v4", "v5"):
+    if cfg["recipe"] in ("v2", "v4", "v5", "v6"):
         from nif_cl.training.dataset import DatasetConfig
         from common import dataset_config
 
@@ -143,7 +146,7 @@ def main(argv=None) -> int:
         settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
             **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
             "interior_fraction": 0.2}))
-    if cfg["recipe"] in ("v3", "v4", "v5"):
+    if cfg["recipe"] in ("v3", "v4", "v5", "v6"):
         settings.update(midpoints=True)
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
                                 f"triptychs_{cfg['recipe']}")
@@ -160,9 +163,12 @@ def main(argv=None) -> int:
             if cfg["recipe"] == "v5" and pname == "proposed":
                 # preset version 3: only the uncertainty weighting reads task priorities
                 extra = dict(albedo_priority=ALBEDO_PRIORITY_V3, albedo_floor=ALBEDO_FLOOR_V3)
+            elif cfg["recipe"] == "v6" and pname == "proposed":
+                # preset version 4: version 2 + the separate albedo field
+                extra = dict(albedo_field=DEFAULT_ALBEDO_FIELD)
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings, **extra)
-            if cfg["recipe"] in ("v3", "v4", "v5"):
+            if cfg["recipe"] in ("v3", "v4", "v5", "v6"):
                 with_parity_rule(model)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]))
@@ -222,6 +228,8 @@ def main(argv=None) -> int:
                   "proposed_albedo_priority": ALBEDO_PRIORITY_V3 if cfg["recipe"] == "v5"
                   else 1.0,
                   "proposed_albedo_floor": ALBEDO_FLOOR_V3 if cfg["recipe"] == "v5" else 0.0,
+                  "proposed_albedo_field": (DEFAULT_ALBEDO_FIELD.to_dict()
+                                            if cfg["recipe"] == "v6" else None),
                   "poses": int(cfg["poses"]), "rays": int(cfg["rays"]),
                   "presets": cfg["presets"], "ray_mix": list(ev.DEFAULT_RAY_MIX),
                   "paper_config": {"R": R, "L": 2, "N0": 64, "Fdim": 3,

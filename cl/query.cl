@@ -32,10 +32,12 @@
  * QUERY_FORCE_FLOAT to take the float path on any device (tests).
  *
  * Network output columns (cl/mlp.cl): 0 p(hit), 1 distance, 2-4 normal, 5-7 albedo.
- * query_decide takes a hit's albedo from columns 5-7 of row i of `alb_net` (stride
- * alb_stride): the network's own output rows (alb_net = net) or, for a model with a separate
- * albedo field (ModelConfig.albedo_field), that field's output rows for the same windows;
- * alb_nonfinite[0] (its non-finite input count, or a zero) is added to counters[3].
+ *
+ * QUERY_KEEP_WINDOW (a model with a separate albedo field, ModelConfig.albedo_field; shaded
+ * queries only): a hit also keeps its deciding window, the K slots' rest points r0, r1
+ * (o_win, 6K floats a ray: r0.xyz r1.xyz per slot, zeros in empty slots, the encoder's
+ * points) and its number of valid slots (o_wn); the host asks the albedo field at those
+ * windows, once per hit ray.  The parity rule keeps its candidate's window the same way.
  *
  * QUERY_PARITY (K = 1): the run-parity rule of nif_cl.rt.parity.  query_advance also writes
  * each window's w_pin / w_pout (the labels of the empty rest cells across its segment's
@@ -57,6 +59,9 @@
 #endif
 #ifndef QUERY_NORMAL_REST
 #define QUERY_NORMAL_REST 1    /* 1: normal_space "rest" (J^-T), 0: "deformed" */
+#endif
+#ifndef QUERY_KEEP_WINDOW
+#define QUERY_KEEP_WINDOW 0    /* 1: a hit keeps its window's rest points (albedo field) */
 #endif
 #ifndef QUERY_PARITY
 #define QUERY_PARITY 0         /* 1: the run-parity rule (nif_cl.rt.parity; K = 1 only) */
@@ -353,8 +358,8 @@ inline int q_rebuild(const int i, const int ray, const int nv, __global const fl
 }
 
 /* A hit (or a candidate) into the per-ray arrays T, N, A, M: t, with `shade` the normal,
- * the albedo (za[5..7]: the window's albedo row) and material. */
-inline void q_store(const int ray, const real t, const real nrm[3], __global const float *za,
+ * the network's albedo (z[5..7]) and material. */
+inline void q_store(const int ray, const real t, const real nrm[3], __global const float *z,
                     const int mat, const int shade, __global real *T, __global real *N,
                     __global float *A, __global int *M)
 {
@@ -362,9 +367,24 @@ inline void q_store(const int ray, const real t, const real nrm[3], __global con
     if (!shade) return;
     for (int a = 0; a < 3; ++a) {
         N[3 * ray + a] = nrm[a];
-        A[3 * ray + a] = za[5 + a];
+        A[3 * ray + a] = z[5 + a];
     }
     M[ray] = mat;
+}
+
+/* Window row i's rest points (K slots of r0, r1) and its valid-slot count into ray `ray`'s
+ * entries of W (6K floats a ray) and WN. */
+inline void q_keep(const int ray, const int i, const int nv, __global const float *w_r0,
+                   __global const float *w_r1, __global float *W, __global int *WN)
+{
+    const size_t wb = (size_t)i * QUERY_K;
+    const size_t rb = (size_t)ray * QUERY_K;
+    for (int k = 0; k < QUERY_K; ++k)
+        for (int a = 0; a < 3; ++a) {
+            W[(rb + k) * 6 + a] = w_r0[3 * (wb + k) + a];
+            W[(rb + k) * 6 + 3 + a] = w_r1[3 * (wb + k) + a];
+        }
+    WN[ray] = nv;
 }
 
 __kernel void query_decide(const int m, __global const int *w_ray, __global int *next_rows,
@@ -385,16 +405,15 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
                            __global int *pr_lab, __global float *pr_best,
                            __global real *cand_t, __global real *cand_n,
                            __global float *cand_alb, __global int *cand_mat,
-                           __global const float *alb_net, const int alb_stride,
-                           __global const int *alb_nonfinite)
+                           __global float *o_win, __global int *o_wn,
+                           __global float *cand_win, __global int *cand_wn)
 {
     const int i = get_global_id(0);
-    if (i == 0) atomic_add(&counters[3], nonfinite[0] + alb_nonfinite[0]);
+    if (i == 0) atomic_add(&counters[3], nonfinite[0]);
     if (i >= m) return;
     const int ray = w_ray[i];
     const int nv = w_n[i];
     __global const float *z = net + (size_t)i * (size_t)net_stride;
-    __global const float *za = alb_net + (size_t)i * (size_t)alb_stride;
     real t, nrm[3] = {0, 0, 0};
     if (z[0] > QUERY_HIT_THRESHOLD) {
         /* decided; a hit past tmax (or before tmin) leaves the ray a miss */
@@ -402,7 +421,10 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
                        tmins, tmaxs, shade, R, corners, occ, &t, nrm))
             return;
         o_hit[ray] = 1;
-        q_store(ray, t, nrm, za, net_material[i], shade, o_t, o_normal, o_albedo, o_material);
+        q_store(ray, t, nrm, z, net_material[i], shade, o_t, o_normal, o_albedo, o_material);
+#if QUERY_KEEP_WINDOW
+        if (shade) q_keep(ray, i, nv, w_r0, w_r1, o_win, o_wn);
+#endif
         return;
     }
 #if QUERY_PARITY
@@ -413,7 +435,10 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
             q_rebuild(i, ray, nv, z, net_real, use_real, w_voxel, w_t0, w_t1, w_r0, w_r1,
                       tmins, tmaxs, shade, R, corners, occ, &t, nrm)) {
             pr_best[ray] = z[0];
-            q_store(ray, t, nrm, za, net_material[i], shade, cand_t, cand_n, cand_alb, cand_mat);
+            q_store(ray, t, nrm, z, net_material[i], shade, cand_t, cand_n, cand_alb, cand_mat);
+#if QUERY_KEEP_WINDOW
+            if (shade) q_keep(ray, i, nv, w_r0, w_r1, cand_win, cand_wn);
+#endif
         }
         if (pout >= 0) {
             const int L = pr_lab[ray];
@@ -427,6 +452,12 @@ __kernel void query_decide(const int m, __global const int *w_ray, __global int 
                         o_albedo[3 * ray + a] = cand_alb[3 * ray + a];
                     }
                     o_material[ray] = cand_mat[ray];
+#if QUERY_KEEP_WINDOW
+                    for (int a = 0; a < 6 * QUERY_K; ++a)
+                        o_win[(size_t)ray * 6 * QUERY_K + a] =
+                            cand_win[(size_t)ray * 6 * QUERY_K + a];
+                    o_wn[ray] = cand_wn[ray];
+#endif
                 }
                 return;
             }

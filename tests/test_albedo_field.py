@@ -1,7 +1,7 @@
 """The separate albedo field (ModelConfig.albedo_field, preset version 4): the query engine
-takes a hit's albedo from that field's row for the hit's window and equals its float64 twin
-(reference.query.query_windows(albedo_field=...)), with and without the parity rule, on the
-device and host paths; occluded ignores it; training leaves the main field bit-identical to
+keeps each hit's window and takes its albedo from that field's answer there, equal to its
+float64 twin (reference.query.query_windows(albedo_field=...)), with and without the parity
+rule; the field is asked once per chunk, for the hits only; occluded ignores it; training leaves the main field bit-identical to
 the same run without it and teaches the albedo; model files keep it, and files whose header
 and parameters disagree about it are refused.  Seeded; R = 16, the bundled default scene."""
 import dataclasses
@@ -16,6 +16,7 @@ from nif_cl import data
 from nif_cl.geometry import deform
 from nif_cl.model.config import DEFAULT_ALBEDO_FIELD
 from nif_cl.model.model import Model, ModelFileError, preset
+from nif_cl.model.query import QueryEngine
 from nif_cl.nn.encoding import EncodingConfig
 from nif_cl.reference import query as refq
 from nif_cl.training.dataset import DatasetConfig, deformed_bounds, kind_counts, sample_rays
@@ -87,7 +88,7 @@ def _twin(m, o, d, theta, tmin, albedo_field, shade=True):
 @pytest.mark.parametrize("version,K", [(4, 1), (4, 2)])
 def test_engine_albedo_comes_from_the_albedo_field(mesh, version, K):
     """Model.trace equals the float64 twin given the same albedo field: hit, albedo and
-    material exactly (the same kernels infer the same window rows), t and normals within
+    material exactly (the same kernels infer the same windows, row by row), t and normals within
     1e-12 (the engine's double reconstruction vs the host's float64, as in test_query).  The
     albedo is the albedo field's, not the main field's head: they differ on nearly every
     hit.  K = 1 has the parity rule on (version 4 = version 2 + the field), K = 2 not."""
@@ -113,20 +114,61 @@ def test_engine_albedo_comes_from_the_albedo_field(mesh, version, K):
     assert np.array_equal(head["hit"], h)
     diff = np.abs(head["albedo"][h] - a["albedo"][h]).max(axis=1)
     assert np.mean(diff > 1e-3) > 0.9
-    # the host path for the albedo field gives the same answers
-    m._engine = None
-    eng = m.query_engine()
-    eng.albedo_field = HostOnly(m.albedo_field)
-    eng._device_alb = False
-    eng._cap = 0                                          # re-pool with the host sizes
-    try:
-        oo, dd, t0, t1 = m._rays(o, d, tmin, np.inf)
-        c = eng.run(oo, dd, t0, t1)
-    finally:
-        m._engine = None
+    # any object with infer() serves as the albedo field (the engine asks it once per chunk)
+    calls = []
+
+    class Counting(HostOnly):
+        def infer(self, points, valid=None, flags=None):
+            calls.append(points.shape[0])
+            return super().infer(points, valid, flags)
+
+    tr = m.set_pose(theta)
+    oo, dd, t0, t1 = m._rays(o, d, tmin, np.inf)
+    eng = QueryEngine(tr, m.field, K, parity=cfg.parity_rule,
+                      albedo_field=Counting(m.albedo_field), chunk=1024)
+    c = eng.run(oo, dd, t0, t1)
     assert np.array_equal(c["hit"], h) and np.array_equal(c["albedo"], a["albedo"])
+    assert len(calls) == 3 and sum(calls) == int(h.sum())    # once per chunk, hits only
+    with pytest.raises(TypeError, match="albedo_field must be"):
+        QueryEngine(tr, m.field, K, albedo_field=object())
     # occluded does not ask the albedo field, and answers as trace does
     assert np.array_equal(m.occluded(o, d, theta, tmin=tmin), h)
+
+
+class LowP(HostOnly):
+    """The main field with p(hit) scaled by 0.2: most windows fall below the threshold, so
+    the parity rule decides many rays by their candidates."""
+
+    def infer(self, points, valid=None, flags=None):
+        r = dict(self.field.infer(points, valid, flags))
+        r["hit_probability"] = (np.asarray(r["hit_probability"], np.float32)
+                                * np.float32(0.2))
+        return r
+
+
+def test_parity_candidates_keep_their_windows(mesh):
+    """With the parity rule deciding rays by a candidate below the threshold (the main field
+    seen through LowP), the candidate's kept window gives the albedo: equal to the twin's,
+    exactly, on the rays the rule decided (at least 20 here)."""
+    require(None, "fp64")
+    cfg = preset("proposed", 4, resolution=R, max_segments=2, albedo_field=SMALL)
+    m = scrambled(Model(mesh, deform.Twist(), cfg, seed=2), 8)
+    rng = np.random.default_rng(23)
+    theta = np.array([-1.5])
+    o, d, tmin = rays_for(m, theta, 3000, rng, mix=(0.3, 0.2, 0.5))
+    oo, dd, t0, t1 = m._rays(o, d, tmin, np.inf)
+    tr = m.set_pose(theta)
+    low = LowP(m.field)
+    runs = {}
+    for parity in (False, True):
+        eng = QueryEngine(tr, low, 1, parity=parity, albedo_field=m.albedo_field)
+        runs[parity] = eng.run(oo, dd, t0, t1)
+        tw = refq.query_windows(tr, low, 1, "rest", "rest", oo, dd, t0, t1, parity=parity,
+                                albedo_field=m.albedo_field)
+        assert np.array_equal(runs[parity]["hit"], tw["hit"])
+        assert np.array_equal(runs[parity]["albedo"], tw["albedo"])
+    fired = runs[True]["hit"] & ~runs[False]["hit"]
+    assert fired.sum() >= 20 and runs[True]["albedo"][fired].any(axis=1).all()
 
 
 def test_occluded_after_a_nonfinite_albedo_field(mesh):

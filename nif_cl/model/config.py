@@ -85,9 +85,9 @@ class ModelConfig(Config):
                          capacity; :meth:`resolved_albedo_field` gives it the field's
                          ``n_points``, ``n_flags`` and ``midpoints``, ``n_materials = 1`` and
                          the loss :data:`ALBEDO_FIELD_LOSS`.  Trained beside the main field on
-                         the pool's hit samples (:func:`nif_cl.training.trainer.train`); in a
-                         shaded query every window is also inferred by it and a hit takes its
-                         albedo from its window's row.  :data:`DEFAULT_ALBEDO_FIELD` is
+                         the pool's hit samples (:func:`nif_cl.training.trainer.train`); a
+                         shaded query asks it once per hit ray, at the window that decided
+                         the hit.  :data:`DEFAULT_ALBEDO_FIELD` is
                          preset version 4's.  Files without it load with None.
 
     Dicts and JSON: :class:`nif_cl.config.Config` (no type tag; ``field`` nests as the

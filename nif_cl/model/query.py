@@ -15,9 +15,9 @@ traversal state and output; then, while rays are active, one iteration is
    ray — the hit's ``t`` rebuilt
    from the predicted distance (:meth:`nif_cl.rt.windows.Windows.reconstruct`'s rules, both
    distance spaces), kept when ``tmin < t < tmax``, and for :meth:`trace` its deformed normal
-   (``J^{-T}`` of the rest normal, :func:`nif_cl.rt.windows.rest_to_deformed_normal`), albedo
-   (from the separate albedo field's row for the same window when the model has one) and
-   material; an undecided ray whose traversal goes on is appended to the next active list
+   (``J^{-T}`` of the rest normal, :func:`nif_cl.rt.windows.rest_to_deformed_normal`), albedo and
+   material (with a separate albedo field the hit keeps its window, and the field is asked
+   once per hit ray at the end of the chunk); an undecided ray whose traversal goes on is appended to the next active list
    (a device counter).
 
 The host enqueues and reads a 16-byte counter block twice per iteration (the number of window
@@ -75,9 +75,10 @@ class QueryEngine:
     device; ``hit_threshold`` the p(hit) that decides a window (0.5); ``parity`` the run-parity
     rule (:mod:`nif_cl.rt.parity`, K = 1 only; off by default); ``albedo_field``: None (the
     albedo comes from ``field``'s head) or a second field with the same window inputs (a
-    model's separate albedo field, :attr:`nif_cl.model.config.ModelConfig.albedo_field`):
-    with shading, every iteration's windows are also inferred by it (device path as for
-    ``field``, or its host ``infer``) and a hit takes its albedo from that field's row.
+    model's separate albedo field, :attr:`nif_cl.model.config.ModelConfig.albedo_field`;
+    anything with ``infer(points, point_valid, flags)``): in a shaded query each hit keeps
+    its deciding window (``QUERY_KEEP_WINDOW``) and, per chunk, the albedo field is asked
+    once per hit ray at those windows.
     """
 
     #: default pool budget (bytes) and the largest default chunk: each iteration has a
@@ -107,6 +108,11 @@ class QueryEngine:
             raise ValueError(f"parity must be True or False, got {parity!r}")
         if parity and int(K) != 1:
             raise ValueError(f"the parity rule needs K = 1 windows, got K = {K}")
+        if albedo_field is not None and not hasattr(albedo_field, "infer"):
+            raise TypeError("albedo_field must be a NeuralField (or have infer(points, "
+                            "point_valid, flags))")
+        #: the separate albedo field, or None
+        self.albedo_field = albedo_field
         self.traverser = traverser
         self.field = field
         self.queue = q = traverser.queue
@@ -127,6 +133,8 @@ class QueryEngine:
             defines["QUERY_HIT_THRESHOLD"] = self.hit_threshold
         if force_float:
             defines["QUERY_FORCE_FLOAT"] = 1
+        if albedo_field is not None:
+            defines["QUERY_KEEP_WINDOW"] = 1
         self._labels = None
         if self.parity:
             defines["QUERY_PARITY"] = 1
@@ -143,14 +151,6 @@ class QueryEngine:
             runtime.Launcher(prg, k, q, local_size=self.local_size) for k in names)
         self._device_net = (getattr(field, "queue", None) is q
                             and hasattr(field, "enqueue_infer_into"))
-        #: the separate albedo field (or None) and whether it runs on the device path
-        self.albedo_field = albedo_field
-        self._device_alb = (albedo_field is not None and getattr(albedo_field, "queue", None)
-                            is q and hasattr(albedo_field, "enqueue_infer_into"))
-        if albedo_field is not None and not (self._device_alb or hasattr(albedo_field,
-                                                                         "infer")):
-            raise TypeError("albedo_field must be a NeuralField or have infer(points, valid, "
-                            "flags)")
         self.chunk = self.default_chunk() if chunk is None else int(chunk)
         self._cap = 0
         self._b = {}
@@ -172,23 +172,9 @@ class QueryEngine:
         n_out = self._n_out()
         net_real = 0 if self._device_net else 4 * rb
         par = (4 + 4 + rb + 3 * rb + 12 + 4 + 8) if self.parity else 0
+        keep = (K * 24 + 4) * (2 if self.parity else 1) if self.albedo_field is not None else 0
         return (24 + 8 + 2 * rb + 8 + 40 + 4 + K * 36 + 4 + K * 24 + K * 3
-                + 4 * n_in + 4 * n_out + 4 + net_real + 1 + rb + 3 * rb + 12 + 4 + par
-                + self._alb_row_bytes())
-
-    def _alb_sizes(self):
-        """(inputs, output columns) per window row of the albedo field's buffers (0, 0
-        without one; the host path needs no inputs and only the head columns)."""
-        a = self.albedo_field
-        if a is None:
-            return 0, 0
-        if self._device_alb:
-            return int(a.n_in), int(a.network_config.n_out)
-        return 0, N_HEAD_COLUMNS
-
-    def _alb_row_bytes(self) -> int:
-        a_in, a_out = self._alb_sizes()
-        return 4 * a_in + 4 * a_out + (4 if a_out else 0)
+                + 4 * n_in + 4 * n_out + 4 + net_real + 1 + rb + 3 * rb + 12 + 4 + par + keep)
 
     def default_chunk(self) -> int:
         """Rays per wavefront by default: ``POOL_BYTES // row_bytes()`` (at least 4096), at
@@ -231,12 +217,11 @@ class QueryEngine:
             "pr_lab": mk(pc, np.int32), "pr_best": mk(pc, np.float32),
             "cand_t": mk(pc, R), "cand_n": mk(3 * pc, R),
             "cand_alb": mk(3 * pc, np.float32), "cand_mat": mk(pc, np.int32)})
-        a_in, a_out = self._alb_sizes()
+        kc = cap if self.albedo_field is not None else 1   # the hits' windows
+        kp = kc if self.parity else 1
         self._b.update({
-            "alb_inputs": mk(cap * a_in, np.float32), "alb_net": mk(cap * a_out, np.float32),
-            "alb_material": mk(cap if a_out else 1, np.int32),
-            "alb_nonfinite": mk(1, np.int32), "zero1": mk(1, np.int32)})
-        self._b["zero1"].fill(0)
+            "o_win": mk(6 * K * kc, np.float32), "o_wn": mk(kc, np.int32),
+            "cand_win": mk(6 * K * kp, np.float32), "cand_wn": mk(kp, np.int32)})
         if self._labels is None:
             self._b["labels"] = mk(1, np.uint8)
         self._cap = cap
@@ -339,20 +324,6 @@ class QueryEngine:
                     b["net_material"][:w], b["nonfinite"])
             else:
                 self._host_infer(b, w, n_out)
-            alb_rows, alb_stride, alb_nf = b["net"], n_out, b["zero1"]
-            if shade and self.albedo_field is not None:
-                a_in, a_out = self._alb_sizes()
-                alb_rows, alb_stride, alb_nf = b["alb_net"], a_out, b["alb_nonfinite"]
-                if self._device_alb:
-                    self.albedo_field.enqueue_infer_into(
-                        b["points"][:w * 2 * K * 3].reshape(w, 2 * K, 3),
-                        b["point_valid"][:w * 2 * K].reshape(w, 2 * K),
-                        b["flags"][:w * K].reshape(w, K),
-                        b["alb_inputs"][:w * a_in].reshape(w, a_in),
-                        b["alb_net"][:w * a_out].reshape(w, a_out),
-                        b["alb_material"][:w], b["alb_nonfinite"])
-                else:
-                    self._host_infer_albedo(b, w, a_out)
             if profile:
                 q.finish()
             tc = time.perf_counter()
@@ -367,7 +338,8 @@ class QueryEngine:
                         b["albedo"].data, b["material"].data, b["w_pin"].data,
                         b["w_pout"].data, b["pr_lab"].data, b["pr_best"].data,
                         b["cand_t"].data, b["cand_n"].data, b["cand_alb"].data,
-                        b["cand_mat"].data, alb_rows.data, np.int32(alb_stride), alb_nf.data)
+                        b["cand_mat"].data, b["o_win"].data, b["o_wn"].data,
+                        b["cand_win"].data, b["cand_wn"].data)
             cl.enqueue_copy(q, cnt, b["counters"].data, is_blocking=True)
             if profile:
                 st["advance_s"] += tb - ta
@@ -411,18 +383,25 @@ class QueryEngine:
             out["normal"][sl] = nrm.reshape(n, 3)
             out["albedo"][sl] = alb.reshape(n, 3)
             out["material"][sl] = mat
+            if self.albedo_field is not None:
+                out["albedo"][sl] = self._albedo_of_hits(b, n, hit.astype(bool))
 
-    def _host_infer_albedo(self, b, m, a_out):
-        """The iteration's inputs to the host, the albedo field's ``infer``, its albedo
-        into the ``alb_net`` rows (test oracles)."""
+    def _albedo_of_hits(self, b, n, hit):
+        """``(n, 3)``: the albedo field's answers at the hits' kept windows (0 on misses)."""
         q, K = self.queue, self.K
-        pts = b["points"][:m * 2 * K * 3].get(queue=q).reshape(m, 2 * K, 3)
-        pv = b["point_valid"][:m * 2 * K].get(queue=q).reshape(m, 2 * K)
-        fl = b["flags"][:m * K].get(queue=q).reshape(m, K)
-        z = np.zeros((m, a_out), np.float32)
-        z[:, OUTPUT_COLUMNS["albedo"]] = self.albedo_field.infer(pts, pv, fl)["albedo"]
-        cl.enqueue_copy(q, b["alb_net"].data, z, is_blocking=True)
-        cl.enqueue_fill_buffer(q, b["alb_nonfinite"].data, np.int32(0), 0, 4)
+        out = np.zeros((n, 3))
+        h = np.flatnonzero(hit)
+        if h.size == 0:
+            return out
+        win = np.empty(6 * K * n, np.float32)
+        wn = np.empty(n, np.int32)
+        cl.wait_for_events([cl.enqueue_copy(q, win, b["o_win"].data, is_blocking=False),
+                            cl.enqueue_copy(q, wn, b["o_wn"].data, is_blocking=False)])
+        pts = win.reshape(n, 2 * K, 3)[h]          # r0_0, r1_0, r0_1, ...: the encoder's order
+        slot = np.arange(K)[None, :] < wn[h, None]
+        valid = np.repeat(slot, 2, axis=1).astype(np.uint8)
+        out[h] = self.albedo_field.infer(pts, valid, slot.astype(np.uint8))["albedo"]
+        return out
 
     def _host_infer(self, b, m, n_out):
         """The iteration's inputs to the host, ``field.infer``, outputs back (test oracles)."""
