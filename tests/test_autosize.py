@@ -149,7 +149,18 @@ def test_config_nbytes_matches_model():
     m2 = Model(mesh, deform.Twist(), v2, normalize=False, _voxels=vox, _transform=tf)
     assert A.config_nbytes(v2, mesh.n_materials) == m2.nbytes > A.config_nbytes(v1, mesh.n_materials)
     with pytest.raises(ValueError, match="unknown preset version"):
+        A.knobs_to_config(k, vox, preset_version=5)
+    # version 4's separate albedo field is not searched: refused, and its bytes (when a
+    # config has one) are counted
+    with pytest.raises(ValueError, match="albedo field is not searched"):
         A.knobs_to_config(k, vox, preset_version=4)
+    import dataclasses
+    from nif_cl.model.config import DEFAULT_ALBEDO_FIELD
+
+    v4 = dataclasses.replace(v2, albedo_field=DEFAULT_ALBEDO_FIELD)
+    m4 = Model(mesh, deform.Twist(), v4, normalize=False, _voxels=vox, _transform=tf)
+    assert A.config_nbytes(v4, mesh.n_materials) == m4.nbytes == \
+        m2.nbytes + m4.albedo_field.nbytes
 
 
 def test_autosize_bad_arguments():

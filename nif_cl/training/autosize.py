@@ -277,6 +277,12 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1):
     from ..nn.field import FieldConfig
     from ..model.config import preset, versioned_field
 
+    if preset_version == 4:
+        raise ValueError("autosize searches the geometry field; preset version 4's separate "
+                         "albedo field is not searched: use preset version 2 (version 4's "
+                         "main field is version 2's) and set ModelConfig.albedo_field on the "
+                         "pick")
+
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
                          n_features_per_level=knobs.n_features_per_level,
@@ -301,6 +307,9 @@ def config_nbytes(config, n_materials=1) -> int:
 
     f = config.resolved_field(n_materials)
     n = f.encoding.n_params + _ref_mlp.layout(f.resolved_network()).n_params + 5
+    a = config.resolved_albedo_field()
+    if a is not None:   # a separate albedo field (ModelConfig.albedo_field): all its floats
+        n += a.encoding.n_params + _ref_mlp.layout(a.resolved_network()).n_params + 5
     return int(4 * n + (config.resolution ** 3 + 7) // 8)
 
 
@@ -697,7 +706,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-default", action="store_true",
                     help="do not train the paper default for comparison")
     ap.add_argument("--preset-version", type=int, default=1,
-                    help="the proposed preset's version of every trial (1, 2 or 3)")
+                    help="the proposed preset's version of every trial (1, 2 or 3; 4's "
+                         "albedo field is not searched)")
     ap.add_argument("--quickstart-recipe", action="store_true",
                     help="train every trial as the quickstart does: a cosine learning-rate "
                          "decay over the run and 35 %% secondary rays")
