@@ -44,6 +44,16 @@
 #define LOSS_FIXED_W4 1.0f
 #endif
 
+/* LOSS_EXTRAS: 1 when some task priority is not 1 or some loss floor is set
+ * (nif_cl.nn.loss.Loss.defines); 0 (default) compiles the uncertainty weighting exactly as
+ * it was before priorities and floors existed, because the same value written with them
+ * (p * (k exp(-s)) L + (0.5 p) s with p = 1) lets the compiler contract the products into
+ * FMAs differently: training drifted by float rounding (measured: parameters up to 4.5e-4
+ * apart after 40 steps), and old tables no longer regenerated bit for bit. */
+#ifndef LOSS_EXTRAS
+#define LOSS_EXTRAS 0
+#endif
+
 /* task priorities p_i of the uncertainty weighting (LossConfig.task_priorities): the whole
  * task term p_i (k_i exp(-s_i) L_i + s_i / 2) is scaled, so at the s_i optimum the task's
  * effective weight is p_i / (2 L_i); 1 = the paper's loss */

@@ -356,9 +356,11 @@ __kernel void mlp_prepare(__global const float *params, const int off_loss,
         }
         for (int i = 0; i < 5; ++i) {
             const float cnt = i == 0 ? a : b;
-#if LOSS_WEIGHTING == 0
+#if LOSS_WEIGHTING == 0 && LOSS_EXTRAS
             const float lam = task_prio(i) * (task_kind(i) * exp(-fmax(params[off_loss + i],
                                                                         task_smin(i))));
+#elif LOSS_WEIGHTING == 0
+            const float lam = task_kind(i) * exp(-params[off_loss + i]);
 #else
             const float lam = fixed_w(i);
 #endif
@@ -793,7 +795,13 @@ __kernel void mlp_finalize(__global const float *params, const int off_loss,
     for (int i = 0; i < 5; ++i) {
         const float cnt = i == 0 ? sw : swh;
         const float L = cnt > 0.0f ? S[i] / cnt : 0.0f;
-#if LOSS_WEIGHTING == 0
+#if LOSS_WEIGHTING == 0 && !LOSS_EXTRAS
+        /* the paper's loss, written as before priorities and floors (loss.h: LOSS_EXTRAS) */
+        const float s = params[off_loss + i];
+        const float lam = task_kind(i) * exp(-s);
+        const float term = cnt > 0.0f ? lam * L + 0.5f * s : 0.0f;
+        const float gs = cnt > 0.0f ? 0.5f - lam * L : 0.0f;
+#elif LOSS_WEIGHTING == 0
         const float s = params[off_loss + i];
         const float p = task_prio(i);
         /* s enters as max(s, floor): below the floor the term is constant and s stays */

@@ -45,6 +45,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-poses", type=int, default=None, help="held-out poses (quick: 2)")
     p.add_argument("--eval-rays", type=int, default=None, help="rays per pose (quick: 1000)")
     p.add_argument("--size", type=int, default=None, help="image width=height (quick: 48)")
+    p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4),
+                   help="the proposed preset's version (default 3, quick: 1); 4: version 2 "
+                        "with a separate albedo field (better geometry, 1.49x the bytes)")
     return p.parse_args(argv)
 
 
@@ -113,7 +116,9 @@ def main(argv=None) -> int:
     # between exterior and interior cells by parity (ModelConfig.parity_rule), and gives the
     # albedo task priority 4 (LossConfig.task_priorities: albedo PSNR 14 -> 27.6 dB, the
     # checkers learned, for normal error 4.4 -> 5.8 deg)
-    mcfg = preset("proposed", version=1 if args.quick else 3, resolution=R)
+    version = args.preset_version if args.preset_version is not None else \
+        (1 if args.quick else 3)
+    mcfg = preset("proposed", version=version, resolution=R)
     model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0
     print(f"scene {args.scene!r}: {mesh.n_faces} triangles -> {model.voxels.n_occupied} voxels "

@@ -83,6 +83,11 @@ def test_loss_component_params_and_defines():
     assert d["LOSS_WEIGHTING"] == 1 and d["LOSS_DIST"] == 1
     d = Loss().defines(NetworkConfig())
     assert d["LOSS_WEIGHTING"] == 0 and d["LOSS_DIST"] == 0
+    # the paper's loss compiles without the priority / floor code (cl/loss.h LOSS_EXTRAS:
+    # written with p = 1 the same value rounds differently, and the default training drifted)
+    assert d["LOSS_EXTRAS"] == 0
+    for kw in (dict(task_priorities=(1, 1, 1, 4, 1)), dict(loss_floors=(0, 0, 0, 0.01, 0))):
+        assert Loss(LossConfig(**kw)).defines(NetworkConfig())["LOSS_EXTRAS"] == 1
     with pytest.raises(TypeError, match="LossConfig"):
         Loss({"weighting": "fixed"})
     assert TASKS == ("occlusion", "distance", "normal", "albedo", "material")

@@ -337,6 +337,10 @@ class Loss:
         for i, f in enumerate(c.loss_floors):
             if f > 0:    # s_i >= log(2 k_i L_floor); else the header's -FLT_MAX (no floor)
                 d[f"LOSS_SMIN{i}"] = float(math.log(2.0 * _KIND[i] * f))
+        # priorities or floors in use: their code path; else the paper's loss compiled as it
+        # was before they existed (cl/loss.h, LOSS_EXTRAS: the same value, other rounding)
+        d["LOSS_EXTRAS"] = int(any(p != 1.0 for p in c.task_priorities) or
+                               any(f > 0 for f in c.loss_floors))
         return d
 
     @staticmethod
