@@ -566,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "the run-parity hit rule; 3: version 2 with the albedo task's "
                         "priority raised (learns textures; normals somewhat less accurate); "
                         "4: version 2 with a separate albedo field (learns textures without "
-                        "costing the geometry; a larger model, ~0.9x the query speed)")
+                        "costing the geometry; a larger model, ~0.93x the query speed)")
     t.add_argument("--steps", type=_positive_int, default=2000)
     t.add_argument("--resolution", "-R", type=_positive_int, default=32)
     t.add_argument("--seed", type=_nonneg_int, default=0)
