@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-from common import cpu_info, med, outside_in_rays, write_json  # noqa: E402
+from common import cpu_info, med, outside_in_rays, timed, write_json  # noqa: E402
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.geometry import deform  # noqa: E402
 from nif_cl.geometry.grid import DeformedGrid  # noqa: E402
@@ -43,12 +42,6 @@ from nif_cl.training.dataset import DatasetConfig  # noqa: E402
 from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 POSES = (np.array([2.0]), np.array([1.9]))   # twist angles (rad across the cube)
-
-
-def timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - t, out
 
 
 def main(argv=None):

@@ -60,15 +60,9 @@ from nif_cl.model.model import Model, preset  # noqa: E402
 from nif_cl.reference.query import query_windows  # noqa: E402
 from nif_cl.rt.trace import TriangleTracer  # noqa: E402
 from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
-from common import cpu_info, med, outside_in_rays  # noqa: E402
+from common import cpu_info, med, outside_in_rays, timed  # noqa: E402
 
 POSES = (np.array([2.0]), np.array([1.9]))   # twist angles (rad across the cube)
-
-
-def timed(fn):
-    t = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - t, out
 
 
 def bench_resolution(bunny, fam, R, args, q):

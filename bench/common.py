@@ -347,6 +347,13 @@ def pyplot():
 
 # --------------------------------------------------------------------------- speed benches
 
+def timed(fn):
+    """``(seconds, fn())``: one wall-clock timing."""
+    t = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t, out
+
+
 def med(xs):
     """Median of a list of timings as a float, None for an empty list."""
     return float(np.median(np.asarray(xs, dtype=np.float64))) if len(xs) else None

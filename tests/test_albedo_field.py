@@ -19,9 +19,10 @@ from nif_cl.model.model import Model, ModelFileError, preset
 from nif_cl.model.query import QueryEngine
 from nif_cl.nn.encoding import EncodingConfig
 from nif_cl.reference import query as refq
-from nif_cl.training.dataset import DatasetConfig, deformed_bounds, kind_counts, sample_rays
+from nif_cl.training.dataset import DatasetConfig
 from nif_cl.training.trainer import TrainConfig, train
 from conftest import require
+from test_query import rays_for      # the same ray mix helper (R = 16, the default scene)
 
 R = 16
 #: a small albedo field for the tests (the preset's own is 2^15-entry tables)
@@ -54,16 +55,6 @@ def poison(field, block="encoding"):
     b = field.layout[block]
     a[b.offset:b.end] = np.nan
     field.store.params.set(a)
-
-
-def rays_for(model, theta, n, rng, mix=(0.4, 0.3, 0.3)):
-    th = np.atleast_2d(theta)
-    b = deformed_bounds(model.deformation, th, model.traverser().rest_corners)
-    cfg = DatasetConfig(outside_fraction=mix[0], secondary_fraction=mix[1],
-                        interior_fraction=mix[2])
-    o, d, tmin, _ = sample_rays(kind_counts(n, cfg.fractions), np.zeros(n, np.int64),
-                                model.deformation, th, b, model.mesh, R, rng, cfg)
-    return o, d, tmin
 
 
 class HostOnly:
@@ -99,7 +90,7 @@ def test_engine_albedo_comes_from_the_albedo_field(mesh, version, K):
     m = scrambled(Model(mesh, deform.Twist(), cfg, seed=3), 8)
     rng = np.random.default_rng(60 + K)
     theta = np.array([1.3])
-    o, d, tmin = rays_for(m, theta, 3000, rng)
+    o, d, tmin = rays_for(m, theta, 3000, rng, (0.4, 0.3, 0.3))
     a = m.trace(o, d, theta, tmin=tmin)
     b = _twin(m, o, d, theta, tmin, m.albedo_field)
     h = a["hit"]
@@ -178,7 +169,7 @@ def test_occluded_after_a_nonfinite_albedo_field(mesh):
     m = scrambled(Model(mesh, deform.Twist(), cfg, seed=3), 8)
     rng = np.random.default_rng(61)
     theta = np.array([0.4])
-    o, d, tmin = rays_for(m, theta, 2000, rng)
+    o, d, tmin = rays_for(m, theta, 2000, rng, (0.4, 0.3, 0.3))
     ok = m.occluded(o, d, theta, tmin=tmin)
     poison(m.albedo_field)
     with pytest.raises(FloatingPointError, match="non-finite network inputs"):
@@ -272,7 +263,7 @@ def test_model_file_keeps_the_albedo_field(mesh, tmp_path):
     m2.attach_mesh(mesh)
     rng = np.random.default_rng(62)
     theta = np.array([-0.7])
-    o, d, tmin = rays_for(m, theta, 1500, rng)
+    o, d, tmin = rays_for(m, theta, 1500, rng, (0.4, 0.3, 0.3))
     a, b = m.trace(o, d, theta, tmin=tmin), m2.trace(o, d, theta, tmin=tmin)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
