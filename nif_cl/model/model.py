@@ -521,14 +521,7 @@ class Model:
                                  f"the network this config builds ({model.field.buffer_size})")
         model.field.set_params(params)
         if model.albedo_field is not None:
-            ap = f.albedo_params
-            if ap is None or model.albedo_field.layout != f.albedo_layout or \
-                    model.albedo_field.buffer_size != ap.size:
-                raise ModelFileError(f"{name}: the albedo field's parameters do not match the "
-                                     "albedo field this config builds")
-            model.albedo_field.set_params(ap)
-        elif f.albedo_params is not None:
-            raise ModelFileError(f"{name}: the file holds albedo-field parameters but its "
-                                 "config has no albedo field")
+            # decode checked the albedo field's config, layout and count against the file
+            model.albedo_field.set_params(f.albedo_params)
         model.training = dict(f.training or {})
         return model

@@ -363,11 +363,12 @@ class QueryEngine:
                cl.enqueue_copy(q, st_i, b["st_i"].data, is_blocking=False)]
         if shade:
             nrm = np.empty(3 * n, R)
-            alb = np.empty(3 * n, np.float32)
             mat = np.empty(n, np.int32)
             evs += [cl.enqueue_copy(q, nrm, b["normal"].data, is_blocking=False),
-                    cl.enqueue_copy(q, alb, b["albedo"].data, is_blocking=False),
                     cl.enqueue_copy(q, mat, b["material"].data, is_blocking=False)]
+            if self.albedo_field is None:     # else the albedo field answers (below)
+                alb = np.empty(3 * n, np.float32)
+                evs.append(cl.enqueue_copy(q, alb, b["albedo"].data, is_blocking=False))
         cl.wait_for_events(evs)
         status = st_i.reshape(n, 5)[:, 4]
         nstack = int(np.count_nonzero(status & STATUS_STACK))
@@ -381,10 +382,9 @@ class QueryEngine:
         out["t"][sl] = t
         if shade:
             out["normal"][sl] = nrm.reshape(n, 3)
-            out["albedo"][sl] = alb.reshape(n, 3)
             out["material"][sl] = mat
-            if self.albedo_field is not None:
-                out["albedo"][sl] = self._albedo_of_hits(b, n, hit.astype(bool))
+            out["albedo"][sl] = (alb.reshape(n, 3) if self.albedo_field is None else
+                                 self._albedo_of_hits(b, n, hit.astype(bool)))
 
     def _albedo_of_hits(self, b, n, hit):
         """``(n, 3)``: the albedo field's answers at the hits' kept windows (0 on misses)."""

@@ -399,7 +399,7 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
     cfg = config
     t_wall = time.perf_counter()
     field = model.field
-    afield = getattr(model, "albedo_field", None)
+    afield = model.albedo_field
     q = model.queue
     report = TrainReport(device=runtime.device_name(q))
     if cfg.learning_rate is not None:
@@ -415,6 +415,8 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
     rng = np.random.default_rng(int(cfg.seed))
     arng = np.random.default_rng(np.random.SeedSequence([int(cfg.seed), ALBEDO_STREAM]))
     apool = {}
+    a_labels = (cla.zeros(q, int(cfg.batch_size), np.int32)   # not read: one material
+                if afield is not None and cfg.steps > 0 else None)
     gen = SampleGenerator(model, cfg.dataset)
     fam = model.deformation
 
@@ -531,7 +533,7 @@ def train(model, config: TrainConfig = TrainConfig(), *, callback=None) -> Train
                 aterms = Loss.read(afield.enqueue_train_step(
                     cla.to_device(q, pool.points[ai]), cla.to_device(q, pool.valid[ai]),
                     cla.to_device(q, pool.flags[ai]), cla.to_device(q, pool.targets[ai]),
-                    cla.to_device(q, np.zeros(B, np.int32))))
+                    a_labels))
             terms = Loss.read(buf)
             s = _read_log_vars(field)
             report.train_s += time.perf_counter() - ts
