@@ -48,6 +48,9 @@ Rows (``--rows``):
   ``DEFAULT_ALBEDO_FIELD``, preset version 4's; with ``cosine`` its learning rate decays
   too): the main field is the row without it, bit for bit, and the albedo comes from the
   second field.
+* ``f16``: float16 hash tables (``EncodingConfig.table_dtype``; in both fields with
+  ``afield``, preset version 5): trained exactly as the row without it, queried with the
+  tables rounded to float16; half the table bytes.
 * ``T15``: the main field's tables at 2^15 entries instead of 2^16 (with ``afield``: about
   the default model's bytes in all).
 
@@ -75,7 +78,7 @@ from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import metrics  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.evaluation import render  # noqa: E402
-from nif_cl.model.config import DEFAULT_ALBEDO_FIELD  # noqa: E402
+from nif_cl.model.config import DEFAULT_ALBEDO_FIELD, half_tables  # noqa: E402
 from nif_cl.model.model import Model, preset  # noqa: E402
 from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
 from nif_cl.rt.trace import trace_reference  # noqa: E402
@@ -89,7 +92,8 @@ EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+grazing+hard", "cosine+grazing+hard25", "cosine+grazing+ema", "ema",
               "cosine+grazing+mid", "cosine+mid", "cosine+grazing+mid+alb2",
               "cosine+grazing+mid+alb3", "cosine+grazing+mid+alb4",
-              "cosine+grazing+mid+afield", "cosine+grazing+mid+afield+T15")
+              "cosine+grazing+mid+afield", "cosine+grazing+mid+afield+T15",
+              "cosine+grazing+mid+afield+f16", "cosine+grazing+mid+f16")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -130,6 +134,8 @@ def row_configs(name, resolution, steps):
                 af = dataclasses.replace(af, optimizer=dataclasses.replace(
                     af.optimizer, schedule="cosine", total_steps=steps))
             cfg = dataclasses.replace(cfg, albedo_field=af)
+        elif part == "f16":
+            cfg = half_tables(cfg)
         elif part == "T15":
             enc = dataclasses.replace(cfg.field.encoding, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

@@ -12,6 +12,8 @@ poses, the per-pose work included:
 * ``v2 trace``: ``set_pose`` + ``Model.trace`` of the version-2 model;
 * ``v4 trace``: the same with the albedo field (asked once per hit ray);
 * ``v4 occluded``: ``set_pose`` + ``Model.occluded`` (never asks the albedo field);
+* ``v5 trace``: the version-4 model with float16 hash tables (preset version 5,
+  ``Model.with_table_dtype``: the same training, the tables read as float16);
 * ``TriangleTracer``: deform the mesh's vertices on the host + ``refit`` + ``intersect``.
 
 The hits, t and normals of v2 and v4 are checked identical (only the albedo differs).
@@ -78,6 +80,9 @@ def main(argv=None):
                                     models[4].field.get_params()))
     if not same_main:
         raise RuntimeError("the version-4 main field differs from version 2's")
+    models[5] = models[4].with_table_dtype("float16")
+    print(f"version 5 (version 4's, float16 tables): {models[5].nbytes / 1024:.0f} KiB",
+          flush=True)
     grid = DeformedGrid(models[2].voxels, fam, POSES[0])
     lo, hi = grid.lowers.min(axis=0), grid.uppers.max(axis=0)
     o, d = outside_in_rays(lo, hi, args.rays, np.random.default_rng(args.seed))
@@ -98,7 +103,7 @@ def main(argv=None):
         tracer.refit(fam.forward(rest_v, P))
         return tracer.intersect(o, d)
 
-    times = {"v2_trace": [], "v4_trace": [], "v4_occluded": [], "tracer": []}
+    times = {"v2_trace": [], "v4_trace": [], "v4_occluded": [], "v5_trace": [], "tracer": []}
     identical = True
     for rep in range(args.repeat):
         P = POSES[rep % 2]
@@ -108,6 +113,8 @@ def main(argv=None):
         times["v4_trace"].append(s)
         s, occ = timed(lambda: run(models[4], P, occluded=True))
         times["v4_occluded"].append(s)
+        s, c = timed(lambda: run(models[5], P))
+        times["v5_trace"].append(s)
         s, _ = timed(lambda: run_tracer(P))
         times["tracer"].append(s)
         identical = identical and all(np.array_equal(a[k], b[k]) for k in
@@ -116,26 +123,37 @@ def main(argv=None):
     if not identical:
         raise RuntimeError("version 4's hits, t, normals or materials differ from version 2's")
     rps = {k: n / med(v) for k, v in times.items()}
+    # version 5 answers as version 4 up to the tables' float16 rounding
+    v5_same_hit = float(np.mean(c["hit"] == b["hit"]))
+    both = c["hit"] & b["hit"]
+    v5_t = float(np.max(np.abs(c["t"][both] - b["t"][both]))) if both.any() else 0.0
     res = {
         "benchmark": "albedo_field_speed", "device": dev, "cpu": cpu,
         "settings": vars(args), "rays": int(n),
         "hit_fraction": float(b["hit"].mean()),
         "bytes": {"v2": int(models[2].nbytes), "v4": int(models[4].nbytes),
+                  "v5": int(models[5].nbytes),
                   "v4_breakdown": models[4].nbytes_breakdown()},
         "rays_per_s": rps,
         "v4_vs_v2_trace": rps["v4_trace"] / rps["v2_trace"],
         "v4_trace_vs_tracer": rps["v4_trace"] / rps["tracer"],
         "v2_trace_vs_tracer": rps["v2_trace"] / rps["tracer"],
         "v4_occluded_vs_trace": rps["v4_occluded"] / rps["v4_trace"],
+        "v5_vs_v4_trace": rps["v5_trace"] / rps["v4_trace"],
+        "v5_trace_vs_tracer": rps["v5_trace"] / rps["tracer"],
+        "v5_hit_agreement_with_v4": v5_same_hit, "v5_max_t_difference_vs_v4": v5_t,
         "identical_geometry": identical, "all_times_s": times,
     }
     print(f"rays/s: v2 trace {rps['v2_trace'] / 1e3:.0f} k | v4 trace "
           f"{rps['v4_trace'] / 1e3:.0f} k | v4 occluded {rps['v4_occluded'] / 1e3:.0f} k | "
+          f"v5 trace {rps['v5_trace'] / 1e3:.0f} k | "
           f"TriangleTracer (deform+refit+trace) {rps['tracer'] / 1e3:.0f} k; hits "
           f"{res['hit_fraction']:.3f} of the rays; v2 / v4 answers identical but the albedo: "
           f"{identical}", flush=True)
     print(f"v4_vs_v2_trace={res['v4_vs_v2_trace']:.3f}")
     print(f"v4_trace_vs_tracer={res['v4_trace_vs_tracer']:.3f}")
+    print(f"v5_vs_v4_trace={res['v5_vs_v4_trace']:.3f} (hit agreement {v5_same_hit:.5f}, "
+          f"max |t difference| {v5_t:.3g})")
     write_json(res, out_path)
     print(f"wrote {out_path}")
     return 0

@@ -165,11 +165,22 @@ def with_parity_rule(model):
 
 
 def load_or_train(raw_mesh, scene, family_name, preset_name, *, queue=None, use_cache=True,
-                  save=True, **settings):
+                  save=True, table_dtype=None, **settings):
     """A trained model from the cache (``out/bench_models``) when one with exactly these
     settings exists, else trained (:func:`train_preset`) and cached.  Returns ``(model,
-    summary)``; ``summary["from_cache"]`` says which."""
+    summary)``; ``summary["from_cache"]`` says which.
+
+    ``table_dtype`` (``"float16"``): the model is then converted to those tables
+    (:meth:`~nif_cl.model.Model.with_table_dtype`) after loading or training; the cache key
+    leaves it out, because float16 tables are trained in float32 exactly as float32 ones
+    (tests/test_half_tables.py), so the float32 entry is the same training."""
     from nif_cl.model.model import Model
+
+    if table_dtype is not None:
+        model, summary = load_or_train(raw_mesh, scene, family_name, preset_name, queue=queue,
+                                       use_cache=use_cache, save=save, **settings)
+        model = model.with_table_dtype(table_dtype)
+        return model, dict(summary, table_dtype=table_dtype, model_bytes=int(model.nbytes))
 
     path = model_cache_path(scene, family_name, preset_name, **settings)
     if use_cache and path.is_file():

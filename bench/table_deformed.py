@@ -71,7 +71,7 @@ def parse_args(argv=None):
     p.add_argument("--rays", type=int, default=None, help="rays per held-out pose")
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4", "v5", "v6"), default="v1",
+    p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4", "v5", "v6", "v7"), default="v1",
                    help="training recipe for every preset: v1 (default) the constant rate and "
                         "default ray mix of the earlier tables; v2 a cosine learning-rate decay "
                         "over the run and 35 %% secondary rays (from "
@@ -86,7 +86,9 @@ def parse_args(argv=None):
                         "baselines' fixed weights do not read it, so their models are v4's: "
                         "the same cache entries); v6 v4 with preset version 4 for proposed "
                         "(a separate albedo field, DEFAULT_ALBEDO_FIELD; its main field is "
-                        "v4's; the baselines are v4's)."
+                        "v4's; the baselines are v4's); v7 v6 with float16 hash tables for "
+                        "proposed (preset version 5: v6's training, the cached v6 models "
+                        "converted with Model.with_table_dtype)."
                         " Other recipes than v1 write their triptychs to triptychs_<recipe>/")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
@@ -138,7 +140,7 @@ def main(argv=None) -> int:
     R = int(cfg["resolution"])
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    if cfg["recipe"] in ("v2", "v4", "v5", "v6"):
+    if cfg["recipe"] in ("v2", "v4", "v5", "v6", "v7"):
         from nif_cl.training.dataset import DatasetConfig
         from common import dataset_config
 
@@ -146,7 +148,7 @@ def main(argv=None) -> int:
         settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
             **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
             "interior_fraction": 0.2}))
-    if cfg["recipe"] in ("v3", "v4", "v5", "v6"):
+    if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7"):
         settings.update(midpoints=True)
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
                                 f"triptychs_{cfg['recipe']}")
@@ -163,17 +165,21 @@ def main(argv=None) -> int:
             if cfg["recipe"] == "v5" and pname == "proposed":
                 # preset version 3: only the uncertainty weighting reads task priorities
                 extra = dict(albedo_priority=ALBEDO_PRIORITY_V3, albedo_floor=ALBEDO_FLOOR_V3)
-            elif cfg["recipe"] == "v6" and pname == "proposed":
-                # preset version 4: version 2 + the separate albedo field
+            elif cfg["recipe"] in ("v6", "v7") and pname == "proposed":
+                # preset version 4: version 2 + the separate albedo field; version 5 the same
+                # with float16 tables (trained as version 4, then converted)
                 extra = dict(albedo_field=DEFAULT_ALBEDO_FIELD)
+                if cfg["recipe"] == "v7":
+                    extra["table_dtype"] = "float16"
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings, **extra)
-            if cfg["recipe"] in ("v3", "v4", "v5", "v6"):
+            if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7"):
                 with_parity_rule(model)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]))
             row = {"family": fam_name, "scene": scene, "preset": pname,
                    **pick(res["vs_exact"]),
+                   "model_bytes": int(model.nbytes),
                    "lin_normal_deg": res["vs_linearized"]["normal_deg"],
                    "lin_distance_mae_voxels": res["vs_linearized"]["distance_mae_voxels"]}
             rows.append(row)
@@ -229,7 +235,8 @@ def main(argv=None) -> int:
                   else 1.0,
                   "proposed_albedo_floor": ALBEDO_FLOOR_V3 if cfg["recipe"] == "v5" else 0.0,
                   "proposed_albedo_field": (DEFAULT_ALBEDO_FIELD.to_dict()
-                                            if cfg["recipe"] == "v6" else None),
+                                            if cfg["recipe"] in ("v6", "v7") else None),
+                  "proposed_table_dtype": "float16" if cfg["recipe"] == "v7" else "float32",
                   "poses": int(cfg["poses"]), "rays": int(cfg["rays"]),
                   "presets": cfg["presets"], "ray_mix": list(ev.DEFAULT_RAY_MIX),
                   "paper_config": {"R": R, "L": 2, "N0": 64, "Fdim": 3,

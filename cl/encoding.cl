@@ -182,16 +182,20 @@ NIF_INLINE void load_points(const __global float *points, int base, int total,
  * (read only when has_valid; pass any 1-byte buffer otherwise).  Padding lanes past the end
  * redo the last point (same values to the same place); invalid points write zeros, and their
  * coordinates are clamped, so garbage in padded slots still indexes inside the table. */
-__kernel void encode_forward(const __global float *params, const int offset,
-                             const __global float *points,
-                             const __global uchar *valid, const int has_valid,
-                             __global float *inputs, const int stride, const int col,
-                             const int n_samples, const int n_points)
+/* Table value i of the float32 tables (tabf) or, when is_half (a compile-time constant at
+ * both call sites, so the branch folds away), of the float16 tables (tabh, read with the
+ * core OpenCL 1.2 vload_half: no cl_khr_fp16 needed; the conversion to float is exact). */
+#define TABLE_READ(i) (is_half ? vload_half((i), tabh) : tabf[(i)])
+
+NIF_INLINE void forward_block(const __global float *tabf, const __global half *tabh,
+                              const int is_half, const __global float *points,
+                              const __global uchar *valid, const int has_valid,
+                              __global float *inputs, const int stride, const int col,
+                              const int n_samples, const int n_points)
 {
     const int total = n_samples * n_points;
     const int base = (int)get_global_id(0) * VEC;
     if (base >= total) return;
-    const __global float *tab = params + offset;
     size_t row[VEC];
     int ok[VEC];
     #pragma unroll
@@ -225,7 +229,7 @@ __kernel void encode_forward(const __global float *params, const int offset,
                 for (int f = 0; f < N_FEAT; ++f) {
                     ufloat t;
                     #pragma unroll
-                    for (int i = 0; i < VEC; ++i) t.a[i] = tab[e.a[i] + f];
+                    for (int i = 0; i < VEC; ++i) t.a[i] = TABLE_READ(e.a[i] + f);
                     acc[f].v = w * t.v + acc[f].v;
                 }
             }
@@ -237,6 +241,43 @@ __kernel void encode_forward(const __global float *params, const int offset,
             }
         }
     }
+}
+
+#undef TABLE_READ
+
+__kernel void encode_forward(const __global float *params, const int offset,
+                             const __global float *points,
+                             const __global uchar *valid, const int has_valid,
+                             __global float *inputs, const int stride, const int col,
+                             const int n_samples, const int n_points)
+{
+    forward_block(params + offset, (const __global half *)0, 0, points, valid, has_valid,
+                  inputs, stride, col, n_samples, n_points);
+}
+
+/* The same forward reading float16 tables (EncodingConfig.table_dtype = "float16"):
+ * tables16[offset + ...] in the float layout's order, one half per float. */
+__kernel void encode_forward_half(const __global half *tables16, const int offset,
+                                  const __global float *points,
+                                  const __global uchar *valid, const int has_valid,
+                                  __global float *inputs, const int stride, const int col,
+                                  const int n_samples, const int n_points)
+{
+    forward_block((const __global float *)0, tables16 + offset, 1, points, valid, has_valid,
+                  inputs, stride, col, n_samples, n_points);
+}
+
+/* out[i] = params[offset + i] rounded to the nearest float16 (ties to even: vstore_half_rte,
+ * as numpy's astype(float16)); bad[0] counts the values that are not finite after rounding
+ * (float32 beyond +-65504 overflows; NaN stays NaN).  One work-item per value. */
+__kernel void tables_to_half(const __global float *params, const int offset,
+                             __global half *out, const int n, volatile __global int *bad)
+{
+    const int i = (int)get_global_id(0);
+    if (i >= n) return;
+    vstore_half_rte(params[offset + i], (size_t)i, out);
+    const uint r = as_uint(vload_half((size_t)i, out));   /* bits: no reliance on IEEE compares */
+    if ((r & 0x7f800000u) == 0x7f800000u) atomic_inc(bad);
 }
 
 /* Scatter the gradients of the VEC points at flat indices [base, base+VEC) (lanes with

@@ -45,7 +45,7 @@ def parse_args(argv=None):
     p.add_argument("--eval-poses", type=int, default=None, help="held-out poses (quick: 2)")
     p.add_argument("--eval-rays", type=int, default=None, help="rays per pose (quick: 1000)")
     p.add_argument("--size", type=int, default=None, help="image width=height (quick: 48)")
-    p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4),
+    p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4, 5),
                    help="the proposed preset's version (default 3, quick: 1); 4: version 2 "
                         "with a separate albedo field (better geometry, 1.49x the bytes)")
     return p.parse_args(argv)

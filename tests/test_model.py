@@ -16,7 +16,7 @@ from nif_cl.training.dataset import DatasetConfig, linearized_first_hit, sample_
 from nif_cl.geometry.grid import InvertedVoxelsError
 from nif_cl.rt.ground_truth import GroundTruth
 from nif_cl.model.config import (ALBEDO_FIELD_LOSS, ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,
-                                 DEFAULT_ALBEDO_FIELD)
+                                 DEFAULT_ALBEDO_FIELD, half_tables)
 from nif_cl.model.model import (FORMAT_VERSION, PRESETS, Model, ModelConfig, ModelFileError,
                           preset)
 from nif_cl.rt.trace import TriangleTracer
@@ -284,9 +284,19 @@ def test_presets_and_config_round_trip():
         else:
             assert v4 == v2 and v4.albedo_field is None
         assert v2.albedo_field is None and v2.resolved_albedo_field() is None
+    # version 5: version 4 with float16 hash tables in both proposed fields (baselines: 2)
+    for name in PRESETS:
+        v4, v5 = preset(name, 4), preset(name, 5)
+        if name == "proposed":
+            assert v5.field.encoding.table_dtype == "float16"
+            assert v5.albedo_field.encoding.table_dtype == "float16"
+            assert v4.field.encoding.table_dtype == "float32"
+            assert half_tables(v4) == v5 and ModelConfig.from_json(v5.to_json()) == v5
+        else:
+            assert v5 == v4 == preset(name, 2)
     with pytest.raises(ValueError, match="albedo_field must be a FieldConfig"):
         preset("proposed", albedo_field={"width": 32})
-    for bad in (0, 5, True, "2"):
+    for bad in (0, 6, True, "2"):
         with pytest.raises(ValueError, match="unknown preset version"):
             preset("proposed", version=bad)
     with pytest.raises(ValueError, match="unknown preset"):

@@ -30,7 +30,8 @@ from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
 __all__ = ["ALBEDO_FIELD_LOSS", "ALBEDO_FLOOR_V3", "ALBEDO_PRIORITY_V3", "DEFAULT_ALBEDO_FIELD",
-           "PRESETS", "PRESET_VERSIONS", "ModelConfig", "preset", "versioned_field"]
+           "PRESETS", "PRESET_VERSIONS", "ModelConfig", "half_tables", "preset",
+           "versioned_field"]
 
 PRESETS = ("lsnif-static", "deformed-baseline", "proposed")
 
@@ -195,8 +196,11 @@ class ModelConfig(Config):
 #: §12; read by the uncertainty weighting only, so the baselines' fixed weights are version
 #: 2's); 4 version 2 with a separate albedo field (:data:`DEFAULT_ALBEDO_FIELD`,
 #: ``ModelConfig.albedo_field``; ``proposed`` only: the baselines stay the papers' one
-#: network, so for them version 4 is version 2)
-PRESET_VERSIONS = (1, 2, 3, 4)
+#: network, so for them version 4 is version 2); 5 version 4 with float16 hash tables in
+#: both of ``proposed``'s fields (``EncodingConfig.table_dtype``: trained in float32 exactly
+#: as version 4, queried with the tables rounded to float16, half the table bytes; the
+#: baselines stay version 2)
+PRESET_VERSIONS = (1, 2, 3, 4, 5)
 
 #: the albedo priority of preset version 3 (bench/ablation_accuracy.py rows ``alb2``..``alb4``)
 ALBEDO_PRIORITY_V3 = 4.0
@@ -239,7 +243,10 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     ``loss_floors``: with priority 1 the default scene's checker texture is not learned;
     the normals lose some accuracy; README "Accuracy work"); 4 version 2 with a separate
     albedo field for ``proposed`` (``albedo_field`` = :data:`DEFAULT_ALBEDO_FIELD`: the
-    texture is learned without taking the geometry's capacity; README "Accuracy work")."""
+    texture is learned without taking the geometry's capacity; README "Accuracy work"); 5
+    version 4 with float16 tables in both fields for ``proposed`` (:func:`half_tables`:
+    training is version 4's bit for bit, the queries read the tables rounded to float16, so
+    the model takes the bytes of version 2's or less; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     _check_version(version)
@@ -265,4 +272,18 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
                 base, parity_rule=int(overrides.get("segments_per_query", 1)) == 1)
     if version >= 4 and name == "proposed" and "albedo_field" not in overrides:
         base = dataclasses.replace(base, albedo_field=DEFAULT_ALBEDO_FIELD)
+    if version >= 5 and name == "proposed":
+        base = half_tables(base)
     return dataclasses.replace(base, **overrides)
+
+
+def half_tables(config: "ModelConfig", dtype: str = "float16") -> "ModelConfig":
+    """``config`` with ``table_dtype = dtype`` in its field's encoding and its albedo
+    field's (when it has one): :class:`~nif_cl.nn.encoding.EncodingConfig`, "Float16
+    tables"."""
+    def f(fc):
+        return dataclasses.replace(fc, encoding=dataclasses.replace(fc.encoding, table_dtype=dtype))
+
+    a = config.albedo_field
+    return dataclasses.replace(config, field=f(config.field),
+                               albedo_field=None if a is None else f(a))

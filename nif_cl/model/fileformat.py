@@ -15,7 +15,9 @@ and optional training info.  A model with a separate albedo field
 (``ModelConfig.albedo_field``) stores that field's parameters after the main field's: the
 header's ``params.count`` counts both, ``params.layout`` is the main field's and
 ``albedo_params`` (``count``, ``layout``, ``field_config``) the albedo field's; files
-without ``albedo_params`` are models without one.  It is written atomically (temp file + ``os.replace``).  Loading
+without ``albedo_params`` are models without one.  Float16 tables
+(``EncodingConfig.table_dtype``) are stored as the float32 values of their float16 rounding
+(exact), so such a file holds 2 bytes a table value more than ``Model.nbytes`` counts.  It is written atomically (temp file + ``os.replace``).  Loading
 checks, in order: size, magic, format version, declared sizes, checksum, then that the
 configs rebuild a network with exactly the stored parameter layout; any failure raises
 :class:`ModelFileError` (a ``ValueError``) saying what is wrong.
@@ -106,9 +108,9 @@ def _header(model) -> dict:
 def to_bytes(model) -> bytes:
     """The bytes of ``model``'s file (module docstring)."""
     header = json.dumps(_header(model), sort_keys=True).encode("utf-8")
-    parts = [model.field.get_params()]
+    parts = [model.field.query_params()]   # float16 tables: their rounded values (exact)
     if getattr(model, "albedo_field", None) is not None:
-        parts.append(model.albedo_field.get_params())
+        parts.append(model.albedo_field.query_params())
     params = np.ascontiguousarray(np.concatenate(parts), dtype="<f4").tobytes()
     body = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header)) + header + params
     return body + hashlib.sha256(body).digest()

@@ -197,6 +197,36 @@ class Model:
         self._pose = None
         return self
 
+    def with_table_dtype(self, dtype: str = "float16") -> "Model":
+        """A new model answering with this one's parameters and its hash tables stored as
+        ``dtype`` (``"float16"`` or ``"float32"``; ``EncodingConfig.table_dtype``, in both
+        fields when it has an albedo field): e.g. a trained float32 model compressed to half
+        the table bytes, or a float16 one back (its tables are then the float16 values).
+        Config, voxels, mesh, seed and training info are this model's; the optimizer state
+        is fresh.  Raises ``FloatingPointError`` when a table value overflows float16."""
+        from .config import half_tables
+        from ..nn.encoding import TABLE_DTYPES, round_tables_half
+
+        if dtype not in TABLE_DTYPES:
+            raise ValueError(f"dtype must be one of {tuple(TABLE_DTYPES)}, got {dtype!r}")
+        with self._lock:
+            cfg = half_tables(self.config, dtype)
+            m = type(self)(None, self.deformation, cfg, self.queue, seed=self.seed,
+                           _voxels=self.voxels, _transform=self.transform,
+                           _n_materials=self.n_materials, _material_names=self.material_names)
+            m.mesh = self.mesh
+            pairs = [(self.field, m.field)]
+            if self.albedo_field is not None:
+                pairs.append((self.albedo_field, m.albedo_field))
+            for src, dst in pairs:
+                p = src.query_params()
+                if dtype == "float16":   # a clear error now rather than at the first query
+                    b = src.layout["encoding"]
+                    round_tables_half(p[b.offset:b.end])
+                dst.set_params(p)
+            m.training = dict(self.training)
+            return m
+
     def traverser(self) -> Traverser:
         if self._traverser is None:
             self._traverser = Traverser(self.voxels, self.queue, max_segments=self.max_segments)

@@ -57,6 +57,17 @@ Summation order differs between modes (and between runs in atomic mode), so grad
 to float32 rounding, not bit for bit.  The kernels assume an in-order queue (the default):
 the private mode's scratch buffer is reused by the next backward call.
 
+Float16 tables (``table_dtype = "float16"``, mixed precision as tiny-cuda-nn's hash grid)
+    Training keeps the tables in float32 (the flat parameter buffer, Adam's master copy) and
+    trains on them unchanged.  Queries read a float16 copy: the float32 values rounded to the
+    nearest float16, ties to even (``vstore_half_rte``; NumPy ``astype(float16)``, the twin
+    :func:`round_tables_half`), made by the ``tables_to_half`` kernel whenever the float32
+    tables changed, read back exactly with ``vload_half`` (core OpenCL 1.2, no
+    ``cl_khr_fp16``).  A value beyond ±65504 would overflow: the conversion raises
+    ``FloatingPointError`` instead of answering with infinities.  The encoded features then
+    go through the same float32 arithmetic, so a float16 query equals the float32 query of
+    the rounded tables bit for bit.  Model bytes count 2 bytes per table value.
+
 γ's sin/cos are an inline polynomial in the kernel (PoCL does not inline the builtins, which
 kept the kernel scalar); measured within 2.1e-7 of float64 sin/cos of the same float32
 argument after the ``(v+1)/2`` remap.
@@ -81,10 +92,14 @@ __all__ = [
     "PRIMES",
     "PRIVATE_SCRATCH_LIMIT",
     "MAX_BAND_FREQUENCY",
+    "TABLE_DTYPES",
+    "round_tables_half",
 ]
 
 PRIMES = (1, 2654435761, 805459861)
 GRAD_MODES = ("auto", "atomic", "private")
+#: table storage types for queries and their bytes per value (module docstring)
+TABLE_DTYPES = {"float32": 4, "float16": 2}
 #: "auto" picks "private" only while (copies-1)·n_params·4 bytes stays below this.
 PRIVATE_SCRATCH_LIMIT = 256 * 2**20
 #: Largest top-band frequency ``freq_scale · 2^(n_frequencies-1)`` (``freq_scale`` itself
@@ -129,6 +144,8 @@ class EncodingConfig(Config):
         log2_hashmap_size (16): ``T = 2^log2_hashmap_size`` entries per hashed level.
         init_scale (1e-4): tables start uniform in ``±init_scale`` (tcnn).
         grad_mode ("auto"): ``"auto" | "atomic" | "private"`` (module docstring).
+        table_dtype ("float32"): how the tables are stored for queries: ``"float32"``, or
+            ``"float16"`` (half the table bytes; module docstring, "Float16 tables").
 
     Dicts and JSON: :class:`nif_cl.config.Config`, tagged ``"otype": "PEHashGrid"``.
     """
@@ -144,6 +161,7 @@ class EncodingConfig(Config):
     log2_hashmap_size: int = 16
     init_scale: float = 1e-4
     grad_mode: str = "auto"
+    table_dtype: str = "float32"
 
     def __post_init__(self):
         def need_int(name, lo, hi):
@@ -179,6 +197,9 @@ class EncodingConfig(Config):
                              f"got {self.per_level_scale!r}")
         if not _is_real(self.init_scale) or not math.isfinite(self.init_scale) or self.init_scale < 0:
             raise ValueError(f"EncodingConfig.init_scale must be a finite number >= 0, got {self.init_scale!r}")
+        if self.table_dtype not in TABLE_DTYPES:
+            raise ValueError(f"EncodingConfig.table_dtype must be one of {TABLE_DTYPES}, got "
+                             f"{self.table_dtype!r}")
         if self.grad_mode not in GRAD_MODES:
             raise ValueError(f"EncodingConfig.grad_mode must be one of {GRAD_MODES}, got {self.grad_mode!r}")
         top = self.resolution(self.n_levels - 1)
@@ -228,6 +249,16 @@ class EncodingConfig(Config):
     def n_params(self) -> int:
         return self.n_entries * self.n_features_per_level
 
+    @property
+    def table_value_bytes(self) -> int:
+        """Bytes of one stored table value: 4 (``float32``) or 2 (``float16``)."""
+        return TABLE_DTYPES[self.table_dtype]
+
+    @property
+    def table_nbytes(self) -> int:
+        """Bytes of the tables as the queries read them: ``n_params · table_value_bytes``."""
+        return self.n_params * self.table_value_bytes
+
     def defines(self) -> dict:
         lv = self.levels
         return {
@@ -243,6 +274,21 @@ class EncodingConfig(Config):
 
 
 # ------------------------------------------------------------------------ host helpers
+
+def round_tables_half(values) -> np.ndarray:
+    """Float32 copy of ``values`` rounded to the nearest float16 (ties to even), as the
+    ``tables_to_half`` kernel stores them; raises ``FloatingPointError`` where a finite value
+    overflows the float16 range (±65504)."""
+    a = np.asarray(values, dtype=np.float32)
+    with np.errstate(over="ignore"):
+        h = a.astype(np.float16)
+    bad = ~np.isfinite(h) & np.isfinite(a)
+    if bad.any():
+        i = int(np.flatnonzero(bad.reshape(-1))[0])
+        raise FloatingPointError(f"table value {a.reshape(-1)[i]!r} (index {i}) overflows "
+                                 "float16 (|v| > 65504): use table_dtype='float32'")
+    return h.astype(np.float32)
+
 
 def assemble_window(r0, r1, valid=None):
     """The ``2K`` encoder points of a window, in ray order, and their validity.
@@ -342,6 +388,8 @@ class Encoding:
         self.local_size = ls = min(ls, self.info.max_work_group_size)
         q = self.queue
         self._k_fwd = runtime.Launcher(self.program, "encode_forward", q, local_size=ls)
+        self._k_fwd_half = runtime.Launcher(self.program, "encode_forward_half", q, local_size=ls)
+        self._k_to_half = runtime.Launcher(self.program, "tables_to_half", q, local_size=ls)
         self._k_bwd_atomic = runtime.Launcher(self.program_bwd, "encode_backward_atomic", q,
                                               local_size=ls)
         # the private-copies backward and its reduction: one work-item per work-group
@@ -440,15 +488,16 @@ class Encoding:
             raise ValueError(f"{name} must not be a view with a base offset")
         return m
 
-    def _flat(self, a, name, offset):
+    def _flat(self, a, name, offset, half_ok=False):
         import pyopencl as cl
 
         if isinstance(a, cl.MemoryObjectHolder):  # a raw Buffer: assumed float32
             size, dtype = a.size // 4, np.dtype(np.float32)
         else:
             size, dtype = a.size, a.dtype
-        if dtype != np.float32:
-            raise ValueError(f"{name} must be float32, got {dtype}")
+        if dtype != np.float32 and not (half_ok and dtype == np.float16):
+            raise ValueError(f"{name} must be float32{' or float16' if half_ok else ''}, "
+                             f"got {dtype}")
         if not _is_int(offset) or offset < 0 or offset + self.n_params > size:
             raise ValueError(f"{name}: block [{offset}, {offset}+{self.n_params}) does not fit "
                              f"the buffer of {size} floats")
@@ -462,8 +511,9 @@ class Encoding:
     def forward(self, params, offset, points, inputs, col=0, valid=None, wait_for=None):
         """Enqueue ψ for ``points (N,P,3)`` into ``inputs[:, col:col+n_output_dims(P)]``.
 
-        ``params``: the model's flat float32 buffer (``pyopencl.array.Array`` or Buffer);
-        ``offset``: this encoding's block offset in floats.  ``points`` and ``valid`` may be
+        ``params``: the model's flat float32 buffer (``pyopencl.array.Array`` or Buffer), or a
+        float16 ``pyopencl.array.Array`` of tables (:meth:`to_half`; read with ``vload_half``);
+        ``offset``: this encoding's block offset in values.  ``points`` and ``valid`` may be
         host arrays (checked: finite, shapes) or device arrays (shapes and dtypes checked;
         non-finite coordinates are not scanned for, they clamp as documented).  Returns the
         event (None when there is nothing to encode).
@@ -471,17 +521,40 @@ class Encoding:
         pts = self._points(points)
         n, p, _ = pts.shape
         self._check_count(n, p)
-        pbuf = self._flat(params, "params", offset)
+        pbuf = self._flat(params, "params", offset, half_ok=True)
+        half = getattr(params, "dtype", None) == np.float16
         inp = self._matrix(inputs, "inputs", n, col, self.n_output_dims(p))
         vbuf, has_v = self._valid(valid, n, p)
         total = n * p
         if total == 0:
             return None
         items = -(-total // self.vector_width)
-        return self._k_fwd(self.queue, items,
+        return (self._k_fwd_half if half else self._k_fwd)(self.queue, items,
                            pbuf, np.int32(offset), pts.data, vbuf.data, np.int32(has_v),
                            inp.data, np.int32(inp.shape[1]), np.int32(col),
                            np.int32(n), np.int32(p), wait_for=wait_for)
+
+    def to_half(self, params, offset, out=None):
+        """The tables of block ``offset`` of the float32 ``params`` rounded to float16
+        (module docstring): into ``out`` (a float16 ``pyopencl.array.Array`` of
+        :attr:`n_params` values; allocated when None) and returned.  Waits for the kernel:
+        raises ``FloatingPointError`` when a value overflows float16 (or was not finite)."""
+        import pyopencl.array as cla
+
+        pbuf = self._flat(params, "params", offset)
+        if out is None:
+            out = cla.empty(self.queue, self.n_params, np.float16)
+        if not isinstance(out, cla.Array) or out.dtype != np.float16 or out.size != self.n_params:
+            raise ValueError(f"out must be a float16 pyopencl array of {self.n_params} values")
+        bad = cla.zeros(self.queue, 1, np.int32)
+        self._k_to_half(self.queue, self.n_params, pbuf, np.int32(offset), out.data,
+                        np.int32(self.n_params), bad.data)
+        nbad = int(bad.get(queue=self.queue)[0])
+        if nbad:
+            raise FloatingPointError(f"{nbad} table values are not finite as float16 (beyond "
+                                     "±65504, or not finite in float32): use "
+                                     "table_dtype='float32'")
+        return out
 
     def backward(self, grads, offset, points, d_inputs, col=0, valid=None, wait_for=None,
                  mode: str | None = None):

@@ -271,6 +271,13 @@ class NeuralField:
         self._bufs = {}
         self._loss_out = None
         self._mid = None      # midpoint scratch (grown, never shrunk)
+        # float16 tables (EncodingConfig.table_dtype): the query copy of the float32 tables,
+        # remade by _query_tables whenever they changed since (train step, set_params)
+        self._tables16 = None
+        self._tables16_stale = True
+        import threading
+
+        self._tables16_lock = threading.Lock()
 
     # -------------------------------------------------------------- sizes
     @property
@@ -285,14 +292,21 @@ class NeuralField:
 
     @property
     def nbytes(self) -> int:
-        """Model bytes: ``4 · n_params`` (float32 parameters)."""
-        return 4 * self.n_params
+        """Model bytes: the parameters as queries read them, ``4 · n_params`` with float32
+        tables; float16 tables (``EncodingConfig.table_dtype``) count 2 bytes a value (the
+        float32 training copy, like the gradients and Adam's moments, is not counted)."""
+        return int(sum(self.nbytes_breakdown().values()))
 
     def nbytes_breakdown(self) -> dict:
-        """``{"hash_grid", "mlp", "loss"}`` float32 bytes; they sum to :attr:`nbytes`."""
-        return {"hash_grid": 4 * self.layout["encoding"].size,
+        """``{"hash_grid", "mlp", "loss"}`` bytes; they sum to :attr:`nbytes`."""
+        return {"hash_grid": self.config.encoding.table_nbytes,
                 "mlp": 4 * self.layout["mlp"].size,
                 "loss": 4 * self.layout["loss"].size}
+
+    @property
+    def table_dtype(self) -> str:
+        """``"float32"`` or ``"float16"``: the tables the queries read."""
+        return self.config.encoding.table_dtype
 
     @property
     def deterministic(self) -> bool:
@@ -359,6 +373,31 @@ class NeuralField:
         a = a.copy()
         a[~self._block_mask()] = 0.0
         self.store.set_all(a)
+        self._tables16_stale = True
+
+    def query_params(self) -> np.ndarray:
+        """Host float32 copy of the flat buffer as the queries use it: :meth:`get_params`,
+        with the tables rounded to float16 (:func:`~nif_cl.nn.encoding.round_tables_half`)
+        when :attr:`table_dtype` is ``"float16"`` (what the NumPy twins are given)."""
+        from .encoding import round_tables_half
+
+        p = self.get_params()
+        if self.table_dtype == "float16":
+            b = self.layout["encoding"]
+            p[b.offset:b.end] = round_tables_half(p[b.offset:b.end])
+        return p
+
+    def _query_tables(self):
+        """``(buffer, offset)`` of the tables the inference path reads: the float32 block, or
+        the float16 copy (remade here, waiting for it, when the float32 tables changed)."""
+        if self.table_dtype != "float16":
+            return self.store.params, self._off_enc
+        with self._tables16_lock:
+            if self._tables16_stale or self._tables16 is None:
+                self._tables16 = self.encoding.to_half(self.store.params, self._off_enc,
+                                                       self._tables16)
+                self._tables16_stale = False
+            return self._tables16, 0
 
     def _block_mask(self):
         m = np.zeros(self.buffer_size, bool)
@@ -493,10 +532,12 @@ class NeuralField:
         self.encoding.window_midpoints(points, valid, pe, ve)
         return pe, ve
 
-    def _enqueue_inputs(self, points, valid, flags, inputs):
-        """Encode (and flag) into ``inputs``; returns the encoded points and valid."""
+    def _enqueue_inputs(self, points, valid, flags, inputs, train=False):
+        """Encode (and flag) into ``inputs``; returns the encoded points and valid.  Training
+        reads the float32 tables, inference :meth:`_query_tables`."""
         pe, ve = self._encoded_points(points, valid)
-        self.encoding.forward(self.store.params, self._off_enc, pe, inputs, 0, ve)
+        tab, off = (self.store.params, self._off_enc) if train else self._query_tables()
+        self.encoding.forward(tab, off, pe, inputs, 0, ve)
         if self.config.n_flags:
             self.encoding.write_flags(flags, inputs, self.config.n_encoded)
         return pe, ve
@@ -591,7 +632,8 @@ class NeuralField:
         b = self._scratch("train", n)
         st = self.store
         st.zero_grad()
-        pe, ve = self._enqueue_inputs(points, valid, flags, b["inputs"])
+        self._tables16_stale = True    # the step changes the float32 tables
+        pe, ve = self._enqueue_inputs(points, valid, flags, b["inputs"], train=True)
         self.network.train_step(self.loss, st.params, st.grads, b["inputs"], targets, labels,
                                 mlp_offset=self._off_mlp, loss_offset=self._off_loss,
                                 weights=weights, d_inputs=b["d_inputs"],

@@ -277,11 +277,12 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1):
     from ..nn.field import FieldConfig
     from ..model.config import preset, versioned_field
 
-    if preset_version == 4:
-        raise ValueError("autosize searches the geometry field; preset version 4's separate "
-                         "albedo field is not searched: use preset version 2 (version 4's "
-                         "main field is version 2's) and set ModelConfig.albedo_field on the "
-                         "pick")
+    if preset_version in (4, 5):
+        raise ValueError(f"autosize searches the geometry field; preset version "
+                         f"{preset_version}'s separate albedo field is not searched: use "
+                         "preset version 2 (version 4's main field is version 2's) and set "
+                         "ModelConfig.albedo_field on the pick (version 5: also "
+                         "nif_cl.model.config.half_tables)")
 
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
@@ -306,11 +307,14 @@ def config_nbytes(config, n_materials=1) -> int:
     from ..reference import mlp as _ref_mlp
 
     f = config.resolved_field(n_materials)
-    n = f.encoding.n_params + _ref_mlp.layout(f.resolved_network()).n_params + 5
+    def field_bytes(fc):   # tables as stored (EncodingConfig.table_nbytes) + float32 MLP + s_i
+        return fc.encoding.table_nbytes + 4 * (_ref_mlp.layout(fc.resolved_network()).n_params + 5)
+
+    n = field_bytes(f)
     a = config.resolved_albedo_field()
-    if a is not None:   # a separate albedo field (ModelConfig.albedo_field): all its floats
-        n += a.encoding.n_params + _ref_mlp.layout(a.resolved_network()).n_params + 5
-    return int(4 * n + (config.resolution ** 3 + 7) // 8)
+    if a is not None:   # a separate albedo field (ModelConfig.albedo_field)
+        n += field_bytes(a)
+    return int(n + (config.resolution ** 3 + 7) // 8)
 
 
 def default_train_config(steps=600, batch_size=4096, seed=0):
