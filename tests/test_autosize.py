@@ -163,6 +163,30 @@ def test_config_nbytes_matches_model():
         m2.nbytes + m4.albedo_field.nbytes
 
 
+def test_knobs_to_config_float16_tables():
+    """``table_dtype="float16"``: the same model with half tables; its bytes (counted without
+    building it) match the built model's and are the float32 count less 2 bytes per table
+    value; an unknown dtype is refused by name."""
+    from nif_cl.model.model import Model
+    from nif_cl.geometry.voxelize import voxelize
+
+    mesh, tf = data.load("teapot").normalized(16)
+    vox = voxelize(mesh, 16)
+    k = A.DEFAULT_START.replace(n_levels=2)
+    c32 = A.knobs_to_config(k, vox, preset_version=2)
+    c16 = A.knobs_to_config(k, vox, preset_version=2, table_dtype="float16")
+    assert c16.field.encoding.table_dtype == "float16"
+    assert c32.field.encoding.table_dtype == "float32"
+    m = Model(mesh, deform.Twist(), c16, normalize=False, _voxels=vox, _transform=tf)
+    enc = c32.field.encoding
+    assert A.config_nbytes(c16, mesh.n_materials) == m.nbytes == \
+        A.config_nbytes(c32, mesh.n_materials) - 2 * enc.n_params
+    with pytest.raises(ValueError, match="table_dtype"):
+        A.knobs_to_config(k, vox, table_dtype="bfloat16")
+    with pytest.raises(ValueError, match="table_dtype"):
+        A.autosize(mesh, deform.Twist(), table_dtype="float64")
+
+
 def test_autosize_bad_arguments():
     mesh = data.load("teapot")
     with pytest.raises(ValueError, match="target_normal_deg"):
@@ -242,9 +266,9 @@ def test_cli_train_target_flags(tmp_path, capsys):
 
 
 def test_autosize_cli_preset_version_and_quickstart_recipe(tmp_path):
-    """``--preset-version 2 --quickstart-recipe``: every trial is a version-2 model (segment
-    midpoints, the parity rule) trained with the cosine decay and the quickstart's ray mix,
-    and the JSON says so."""
+    """``--preset-version 2 --quickstart-recipe --table-dtype float16``: every trial is a
+    version-2 model (segment midpoints, the parity rule) with half tables, trained with the
+    cosine decay and the quickstart's ray mix, and the JSON says so."""
     import json
 
     from nif_cl.model.model import Model
@@ -253,11 +277,14 @@ def test_autosize_cli_preset_version_and_quickstart_recipe(tmp_path):
     assert A.main(["--mesh", "teapot", "--steps", "20", "--batch-size", "512",
                    "--max-trials", "1", "--eval-poses", "1", "--eval-rays", "256",
                    "--no-default", "--preset-version", "2", "--quickstart-recipe",
-                   "--json", str(js), "--save", str(nif)]) == 0
+                   "--table-dtype", "float16", "--json", str(js), "--save", str(nif)]) == 0
     d = json.loads(js.read_text())
     assert d["preset_version"] == 2 and d["quickstart_recipe"] is True
+    assert d["table_dtype"] == "float16"
+    assert d["config"]["field"]["encoding"]["table_dtype"] == "float16"
     m = Model.load(nif)
     assert m.field.config.midpoints and m.config.parity_rule
+    assert m.field.table_dtype == "float16" and m.nbytes == d["nbytes"]
     tc = m.training["train_config"]
     assert tc["lr_schedule"] == "cosine" and tc["dataset"]["secondary_fraction"] == 0.35
 

@@ -271,18 +271,25 @@ def sized_encoding(occupancy, encoding: EncodingConfig, **kw) -> EncodingConfig:
 
 # --------------------------------------------------------------------------- configs
 
-def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1):
+def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1,
+                    table_dtype="float32"):
     """The :class:`~nif_cl.model.ModelConfig` (``proposed`` preset, ``preset_version``) of
-    ``knobs``; a sized table needs the ``voxels`` at ``knobs.resolution``."""
+    ``knobs``; a sized table needs the ``voxels`` at ``knobs.resolution``.  ``table_dtype``
+    ``"float16"`` stores the hash tables as half floats
+    (:func:`nif_cl.model.config.half_tables`; training keeps a float32 master copy)."""
     from ..nn.field import FieldConfig
-    from ..model.config import preset, versioned_field
+    from ..model.config import half_tables, preset, versioned_field
+    from ..nn.encoding import TABLE_DTYPES
+
+    if table_dtype not in TABLE_DTYPES:
+        raise ValueError(f"table_dtype must be one of {TABLE_DTYPES}, got {table_dtype!r}")
 
     if preset_version in (4, 5):
         raise ValueError(f"autosize searches the geometry field; preset version "
                          f"{preset_version}'s separate albedo field is not searched: use "
                          "preset version 2 (version 4's main field is version 2's) and set "
                          "ModelConfig.albedo_field on the pick (version 5: also "
-                         "nif_cl.model.config.half_tables)")
+                         "table_dtype='float16')")
 
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
@@ -297,8 +304,9 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1):
     # the knobs' field replaces the preset's, so the version's field changes go on it here
     # (the parity rule, a ModelConfig field, comes from preset() itself)
     fc = versioned_field(fc, preset_version)
-    return preset("proposed", preset_version, resolution=knobs.resolution, field=fc,
-                  segments_per_query=knobs.segments_per_query)
+    cfg = preset("proposed", preset_version, resolution=knobs.resolution, field=fc,
+                 segments_per_query=knobs.segments_per_query)
+    return cfg if table_dtype == "float32" else half_tables(cfg, table_dtype)
 
 
 def config_nbytes(config, n_materials=1) -> int:
@@ -463,7 +471,8 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
              train_config=None, eval_poses=3, eval_rays=4096, eval_seed=0, seed=0,
              start: Knobs | None = None, components=COMPONENTS, max_load=1.0,
              reference_resolution=32, include_default=False, queue=None,
-             progress=None, min_gain=0.1, preset_version=1) -> AutosizeResult:
+             progress=None, min_gain=0.1, preset_version=1,
+             table_dtype="float32") -> AutosizeResult:
     """Smallest configuration meeting the targets on held-out poses (module docstring).
 
     ``mesh``: a :class:`~nif_cl.geometry.mesh.Mesh` in its own units; ``deformation``: a family.
@@ -477,6 +486,9 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
     ``progress``: a callable taking a line of text (e.g. ``print``), or None.
     ``preset_version``: the ``proposed`` preset's version every trial is built with
     (:func:`nif_cl.model.config.preset`; 2 adds segment midpoints and the parity rule).
+    ``table_dtype``: ``"float16"`` stores every trial's hash tables as half floats
+    (:func:`nif_cl.model.config.half_tables`): the byte counts and the accuracy are those
+    of the half tables.
     """
     from .. import runtime
     from ..evaluation.evaluate import evaluate
@@ -509,6 +521,10 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
     start = DEFAULT_START if start is None else start
     if not isinstance(start, Knobs):
         raise TypeError(f"start must be a Knobs, got {type(start).__name__}")
+    from ..nn.encoding import TABLE_DTYPES
+
+    if table_dtype not in TABLE_DTYPES:
+        raise ValueError(f"table_dtype must be one of {TABLE_DTYPES}, got {table_dtype!r}")
     tcfg = default_train_config(seed=seed) if train_config is None else train_config
     if not isinstance(tcfg, TrainConfig):
         raise TypeError(f"train_config must be a TrainConfig, got {type(tcfg).__name__}")
@@ -520,14 +536,14 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
 
     def build(knobs):
         rest, tf, vox = scene.at(knobs.resolution)
-        cfg = knobs_to_config(knobs, vox, max_load, preset_version)
+        cfg = knobs_to_config(knobs, vox, max_load, preset_version, table_dtype)
         return Model(rest, deformation, cfg, queue=q, seed=seed, normalize=False,
                      _voxels=vox, _transform=tf)
 
     def nbytes_of(knobs):
         rest, tf, vox = scene.at(knobs.resolution)
-        return config_nbytes(knobs_to_config(knobs, vox, max_load, preset_version),
-                             rest.n_materials)
+        return config_nbytes(knobs_to_config(knobs, vox, max_load, preset_version,
+                                             table_dtype), rest.n_materials)
 
     def run_trial(knobs, why, rnd):
         t0 = time.perf_counter()
@@ -712,6 +728,9 @@ def main(argv=None) -> int:
     ap.add_argument("--preset-version", type=int, default=1,
                     help="the proposed preset's version of every trial (1, 2 or 3; 4's "
                          "albedo field is not searched)")
+    ap.add_argument("--table-dtype", default="float32", choices=("float32", "float16"),
+                    help="hash-table storage of every trial (float16: half the table bytes; "
+                         "training keeps a float32 master copy)")
     ap.add_argument("--quickstart-recipe", action="store_true",
                     help="train every trial as the quickstart does: a cosine learning-rate "
                          "decay over the run and 35 %% secondary rays")
@@ -744,12 +763,14 @@ def main(argv=None) -> int:
                    max_seconds=a.max_seconds, max_bytes=a.max_bytes,
                    eval_poses=a.eval_poses, eval_rays=a.eval_rays,
                    train_config=tcfg, preset_version=a.preset_version, start=start,
+                   table_dtype=a.table_dtype,
                    include_default=not a.no_default, progress=print,
                    components=tuple(c for c in a.components.split(",") if c))
     if a.json:
         d = res.to_dict()
         d.update(mesh=a.mesh, deformation=a.deformation, steps=a.steps,
                  batch_size=a.batch_size, preset_version=a.preset_version,
+                 table_dtype=a.table_dtype,
                  quickstart_recipe=bool(a.quickstart_recipe), resumed_from=a.resume)
         write_json(d, Path(a.json))
         print(f"wrote {a.json}")
