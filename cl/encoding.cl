@@ -66,6 +66,8 @@ typedef uint vuint;
 #define TO_VINT(x) ((int)(x))
 #define TO_VUINT(x) ((uint)(x))
 #define TO_VFLOAT(x) ((float)(x))
+#define AS_VFLOAT(x) as_float(x)
+#define AS_VUINT(x) as_uint(x)
 #elif VEC == 2 || VEC == 4 || VEC == 8
 typedef CAT(float, VEC) vfloat;
 typedef CAT(int, VEC) vint;
@@ -73,6 +75,8 @@ typedef CAT(uint, VEC) vuint;
 #define TO_VINT(x) CAT(convert_int, VEC)(x)
 #define TO_VUINT(x) CAT(convert_uint, VEC)(x)
 #define TO_VFLOAT(x) CAT(convert_float, VEC)(x)
+#define AS_VFLOAT(x) CAT(as_float, VEC)(x)
+#define AS_VUINT(x) CAT(as_uint, VEC)(x)
 #else
 #error "VEC must be 1, 2, 4 or 8 (16 lanes made the unrolled body too large to help)"
 #endif
@@ -182,12 +186,57 @@ NIF_INLINE void load_points(const __global float *points, int base, int total,
  * (read only when has_valid; pass any 1-byte buffer otherwise).  Padding lanes past the end
  * redo the last point (same values to the same place); invalid points write zeros, and their
  * coordinates are clamped, so garbage in padded slots still indexes inside the table. */
-/* Table value i of the float32 tables (tabf) or, when is_half (a compile-time constant at
- * both call sites, so the branch folds away), of the float16 tables (tabh, read with the
- * core OpenCL 1.2 vload_half: no cl_khr_fp16 needed; the conversion to float is exact). */
-#define TABLE_READ(i) (is_half ? vload_half((i), tabh) : tabf[(i)])
+/* float16 bits (one per lane, in the low 16 bits) -> float32, exactly, for every finite
+ * half (the tables hold no inf or NaN: tables_to_half refuses them), with lane-parallel
+ * integer operations and no denormal anywhere: the 15 exponent-and-mantissa bits go to bits
+ * 13..27 and the exponent is rebiased 15 -> 127 (+ 112 << 23), which is the value of a
+ * normal half; a subnormal half m * 2^-24 (exponent bits 0) comes out as 2^-15 (1 + m/1024),
+ * and one more exponent step minus 2^-14 gives m * 2^-24 exactly (Sterbenz: the difference
+ * of two floats within a factor 2); the sign bit goes back on last.  PoCL's vload_half, one
+ * scalar call per value, made the float16 forward 4-6x slower than the float32 one; this
+ * decode 1.6x (bench/bench_half_decode.py, README). */
+NIF_INLINE vfloat half_bits_to_vfloat(const vuint h)
+{
+    const vuint u = ((h & 0x7fffu) << 13) + 0x38000000u;
+    const vfloat nrm = AS_VFLOAT(u);
+    const vfloat sub = AS_VFLOAT(u + 0x00800000u) - 0x1p-14f;
+    const vfloat v = ((h & 0x7c00u) != 0u) ? nrm : sub;
+    return AS_VFLOAT(AS_VUINT(v) | ((h & 0x8000u) << 16));
+}
 
-NIF_INLINE void forward_block(const __global float *tabf, const __global half *tabh,
+/* HALF_BITS (a -D define, default 1): float16 tables are decoded with half_bits_to_vfloat
+ * from their 16-bit patterns; 0: with the core OpenCL 1.2 vload_half (no cl_khr_fp16
+ * needed), for devices that convert in hardware.  Both are exact, so they agree bit for
+ * bit; the host picks 1 on CPU devices and 0 elsewhere (Encoding.half_decode). */
+#ifndef HALF_BITS
+#define HALF_BITS 1
+#endif
+
+/* The VEC table values e.a[i] + f of the float32 tables (tabf) or, when is_half (a
+ * compile-time constant at both call sites, so the branch folds away), of the float16 tables
+ * (tabh: their 16-bit patterns, read as HALF_BITS says). */
+NIF_INLINE vfloat table_gather(const __global float *tabf, const __global ushort *tabh,
+                               const int is_half, const uuint e, const int f)
+{
+    ufloat t;
+    if (!is_half) {
+        #pragma unroll
+        for (int i = 0; i < VEC; ++i) t.a[i] = tabf[e.a[i] + f];
+        return t.v;
+    }
+#if HALF_BITS
+    uuint hb;
+    #pragma unroll
+    for (int i = 0; i < VEC; ++i) hb.a[i] = (uint)tabh[e.a[i] + f];
+    return half_bits_to_vfloat(hb.v);
+#else
+    #pragma unroll
+    for (int i = 0; i < VEC; ++i) t.a[i] = vload_half(e.a[i] + f, (const __global half *)tabh);
+    return t.v;
+#endif
+}
+
+NIF_INLINE void forward_block(const __global float *tabf, const __global ushort *tabh,
                               const int is_half, const __global float *points,
                               const __global uchar *valid, const int has_valid,
                               __global float *inputs, const int stride, const int col,
@@ -226,12 +275,8 @@ NIF_INLINE void forward_block(const __global float *tabf, const __global half *t
                 uuint e;
                 vfloat w = corner(l, c, ix, iy, iz, ux, uy, uz, &e.v);
                 #pragma unroll
-                for (int f = 0; f < N_FEAT; ++f) {
-                    ufloat t;
-                    #pragma unroll
-                    for (int i = 0; i < VEC; ++i) t.a[i] = TABLE_READ(e.a[i] + f);
-                    acc[f].v = w * t.v + acc[f].v;
-                }
+                for (int f = 0; f < N_FEAT; ++f)
+                    acc[f].v = w * table_gather(tabf, tabh, is_half, e, f) + acc[f].v;
             }
             #pragma unroll
             for (int i = 0; i < VEC; ++i) {
@@ -243,7 +288,6 @@ NIF_INLINE void forward_block(const __global float *tabf, const __global half *t
     }
 }
 
-#undef TABLE_READ
 
 __kernel void encode_forward(const __global float *params, const int offset,
                              const __global float *points,
@@ -251,13 +295,13 @@ __kernel void encode_forward(const __global float *params, const int offset,
                              __global float *inputs, const int stride, const int col,
                              const int n_samples, const int n_points)
 {
-    forward_block(params + offset, (const __global half *)0, 0, points, valid, has_valid,
+    forward_block(params + offset, (const __global ushort *)0, 0, points, valid, has_valid,
                   inputs, stride, col, n_samples, n_points);
 }
 
 /* The same forward reading float16 tables (EncodingConfig.table_dtype = "float16"):
- * tables16[offset + ...] in the float layout's order, one half per float. */
-__kernel void encode_forward_half(const __global half *tables16, const int offset,
+ * tables16[offset + ...] in the float layout's order, one half (its 16 bits) per float. */
+__kernel void encode_forward_half(const __global ushort *tables16, const int offset,
                                   const __global float *points,
                                   const __global uchar *valid, const int has_valid,
                                   __global float *inputs, const int stride, const int col,

@@ -5,9 +5,10 @@
 
 The bundled ``default`` scene (a column with rings and a sphere, four materials) under the
 ``twist`` family: trains the ``proposed`` preset (pose distribution, log distance,
-uncertainty weighting, PE∘hash-grid encoding; the full run is preset version 3: it also
-encodes each segment's midpoint, uses the run-parity hit rule and raises the albedo task's
-priority, and it decays the learning rate by a cosine), then
+uncertainty weighting, PE∘hash-grid encoding; the full run is preset version 5: it also
+encodes each segment's midpoint, uses the run-parity hit rule, learns the albedo in a
+separate small field and stores both fields' hash tables as float16, and it decays the
+learning rate by a cosine), then
 
 * renders one held-out pose with the model beside the exact deformed mesh, with error
   maps (EXR + PNG files of both, and one overview PNG: rows normal / albedo / depth /
@@ -46,8 +47,10 @@ def parse_args(argv=None):
     p.add_argument("--eval-rays", type=int, default=None, help="rays per pose (quick: 1000)")
     p.add_argument("--size", type=int, default=None, help="image width=height (quick: 48)")
     p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4, 5),
-                   help="the proposed preset's version (default 3, quick: 1); 4: version 2 "
-                        "with a separate albedo field (better geometry, 1.49x the bytes)")
+                   help="the proposed preset's version (default 5, quick: 1); 3: version 2 "
+                        "with the albedo task's priority raised; 4: version 2 with a separate "
+                        "albedo field (1.49x the bytes); 5: version 4 with float16 hash "
+                        "tables (0.78x the default model's bytes)")
     return p.parse_args(argv)
 
 
@@ -110,14 +113,15 @@ def main(argv=None) -> int:
     deformation = make_deformation(args.deformation)
     mesh = data.load(args.scene)
     t0 = time.perf_counter()
-    # full run: preset version 3 encodes each segment's midpoint too (FieldConfig.midpoints,
+    # full run: preset version 5 encodes each segment's midpoint too (FieldConfig.midpoints,
     # the best input of bench/ablation_accuracy.py: normal error 5.3 -> 4.4 deg, distance
     # 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the exact mesh), decides runs
-    # between exterior and interior cells by parity (ModelConfig.parity_rule), and gives the
-    # albedo task priority 4 (LossConfig.task_priorities: albedo PSNR 14 -> 27.6 dB, the
-    # checkers learned, for normal error 4.4 -> 5.8 deg)
+    # between exterior and interior cells by parity (ModelConfig.parity_rule), learns the
+    # albedo in a separate field (ModelConfig.albedo_field: albedo PSNR 14 -> 25 dB, the
+    # checkers learned, the geometry unchanged) and queries float16 hash tables
+    # (EncodingConfig.table_dtype: 2455 -> 1276 KB, the same metrics to 3 digits)
     version = args.preset_version if args.preset_version is not None else \
-        (1 if args.quick else 3)
+        (1 if args.quick else 5)
     mcfg = preset("proposed", version=version, resolution=R)
     model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0

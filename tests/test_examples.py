@@ -37,22 +37,24 @@ def test_example_runs_quick(script, tmp_path):
         f"{script.name} did not write {out}; stdout:\n{proc.stdout[-2000:]}")
 
 
-def test_quickstart_preset_version_4(tmp_path):
-    """The quickstart's quick run with ``--preset-version 4`` (the separate albedo field)
-    trains, renders, evaluates and saves a model whose file brings the albedo field back."""
+def test_quickstart_preset_version_5(tmp_path):
+    """The quickstart's quick run with ``--preset-version 5`` (the full run's default: the
+    separate albedo field and float16 hash tables) trains, renders, evaluates and saves a
+    model whose file brings both fields back with half tables."""
     out = tmp_path / "qs"
     env = dict(os.environ)
     rest = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + rest)
     env["MPLBACKEND"] = "Agg"
     proc = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), "--quick",
-                           "--preset-version", "4", "--out", str(out)], cwd=tmp_path, env=env,
+                           "--preset-version", "5", "--out", str(out)], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=TIMEOUT_S)
     assert proc.returncode == 0, f"stdout:\n{proc.stdout[-2000:]}\nstderr:\n{proc.stderr[-3000:]}"
     from nif_cl.model.model import Model
 
     m = Model.load(out / "model.nif")
     assert m.albedo_field is not None and m.config.field.midpoints
+    assert m.field.table_dtype == "float16" and m.albedo_field.table_dtype == "float16"
     assert (out / "metrics.json").is_file()
 
 

@@ -72,19 +72,29 @@ def test_overflow_or_non_finite_raises(queue, bad):
             round_tables_half(tab)
 
 
-def test_forward_half_matches_twin_and_float32_kernel(queue):
-    """encode_forward_half: bit-identical to encode_forward given the rounded tables (the
-    features are read exactly with vload_half, then the same float32 arithmetic), and within
-    1e-6 of the float64 twin on the rounded tables (as test_encoding's grid test: float32
-    weights and an 8-term float32 sum of |w f| <= 1); the rounding itself moves the
-    features by up to ~2^-11 of the table values, which the test also sees."""
+@pytest.mark.parametrize("decode", ["bits", "vload_half"])
+def test_forward_half_matches_twin_and_float32_kernel(queue, decode):
+    """encode_forward_half, with either decode of the 16-bit patterns (the integer rebuild,
+    the default on CPUs, or vload_half): bit-identical to encode_forward given the rounded tables
+    (both decodes are exact, then the same float32 arithmetic), and within 1e-6 of the
+    float64 twin on the rounded tables (as test_encoding's grid test: float32 weights and an
+    8-term float32 sum of |w f| <= 1); the rounding itself moves the features by up to ~2^-11
+    of the table values, which the test also sees.  The tables span 10^-9..1 in magnitude,
+    so many values are float16 subnormals or round to (signed) zero, plus the edge values."""
     for kw in (MIXED, dict(log2_hashmap_size=14)):      # grid-only mixed dense/hashed; PE
         c = EncodingConfig(**kw)
-        enc = Encoding(c, queue)
-        tab = np.random.default_rng(2).uniform(-1, 1, enc.n_params).astype(np.float32)
+        enc = Encoding(c, queue, half_decode=decode)
+        assert enc.half_decode == decode
+        rng = np.random.default_rng(2)
+        tab = (rng.uniform(-1, 1, enc.n_params) * 10.0 ** rng.uniform(-9, 0, enc.n_params)
+               ).astype(np.float32)
+        e = _edge_values()
+        tab[:e.size] = np.clip(e, -1, 1)
         pts = np.random.default_rng(3).uniform(0, 1, (301, 3, 3)).astype(np.float32)
         pts[0, 0], pts[0, 1] = 0.0, 1.0
         rt = round_tables_half(tab)
+        sub = np.abs(rt) < 2.0 ** -14
+        assert (sub & (rt != 0)).mean() > 0.1 and (rt == 0).any()   # subnormals exercised
         h = enc.to_half(cla.to_device(queue, tab), 0)
         out = cla.zeros(queue, (301, enc.n_output_dims(3)), np.float32)
         enc.forward(h, 0, pts, out)
@@ -97,6 +107,29 @@ def test_forward_half_matches_twin_and_float32_kernel(queue):
     # dtype checks: a float64 table buffer is refused by name
     with pytest.raises(ValueError, match="float32 or float16"):
         enc.forward(cla.zeros(queue, enc.n_params, np.float64), 0, pts, out)
+    with pytest.raises(ValueError, match="half_decode"):
+        Encoding(EncodingConfig(**MIXED), queue, half_decode="fast")
+
+
+def test_forward_half_subnormal_tables_exact(queue):
+    """Tables of nothing but float16 subnormals and zeros, +-, every pattern: both decodes
+    give the float32 kernel's features on the same values bit for bit, and those features are
+    not flushed (a decode that zeroed subnormals would return zeros, one that got their
+    exponent step wrong would be off by powers of two)."""
+    c = EncodingConfig(**MIXED)
+    bits = np.arange(0, 0x0400, dtype=np.uint16)
+    vals = np.concatenate([bits, bits | 0x8000]).view(np.float16).astype(np.float32)
+    pts = np.random.default_rng(4).uniform(0, 1, (257, 2, 3)).astype(np.float32)
+    for decode in ("bits", "vload_half"):
+        enc = Encoding(c, queue, half_decode=decode)
+        tab = np.resize(vals, enc.n_params)
+        h = enc.to_half(cla.to_device(queue, tab), 0)
+        assert np.array_equal(h.get().astype(np.float32), tab)
+        out = cla.zeros(queue, (257, enc.n_output_dims(2)), np.float32)
+        enc.forward(h, 0, pts, out)
+        got = out.get()
+        assert np.array_equal(got, enc.encode(tab, pts))
+        assert (got != 0).mean() > 0.9 and np.abs(got).max() < 2.0 ** -14
 
 
 def _field(table_dtype, seed=5):

@@ -93,6 +93,7 @@ __all__ = [
     "PRIVATE_SCRATCH_LIMIT",
     "MAX_BAND_FREQUENCY",
     "TABLE_DTYPES",
+    "HALF_DECODES",
     "round_tables_half",
 ]
 
@@ -100,6 +101,10 @@ PRIMES = (1, 2654435761, 805459861)
 GRAD_MODES = ("auto", "atomic", "private")
 #: table storage types for queries and their bytes per value (module docstring)
 TABLE_DTYPES = {"float32": 4, "float16": 2}
+#: how the forward kernel reads float16 tables (``Encoding(half_decode=...)``): "bits"
+#: rebuilds the float32 from the 16-bit pattern with integer operations (cl/encoding.cl,
+#: half_bits_to_vfloat), "vload_half" uses OpenCL's conversion; both exact
+HALF_DECODES = ("bits", "vload_half")
 #: "auto" picks "private" only while (copies-1)·n_params·4 bytes stays below this.
 PRIVATE_SCRATCH_LIMIT = 256 * 2**20
 #: Largest top-band frequency ``freq_scale · 2^(n_frequencies-1)`` (``freq_scale`` itself
@@ -347,6 +352,11 @@ class Encoding:
     per lane anyway, and 1 is the fastest for the private-table mode on PoCL).
     ``local_size``: work-group size of the forward / atomic-backward kernels (default
     ``DEFAULT_LOCAL_SIZE`` = 64, clipped to the device limit; 16–256 run alike on PoCL).
+    ``half_decode``: how float16 tables are read (:data:`HALF_DECODES`; default ``"bits"`` on
+    CPU devices — PoCL's ``vload_half`` made the float16 forward 4–6× slower than the float32
+    one there, ``"bits"`` 1.6× (``bench/bench_half_decode.py``) — and ``"vload_half"``
+    elsewhere, where GPUs convert in hardware); both are exact, so the outputs do not
+    depend on it.
     """
 
     param_group = "hash_tables"
@@ -363,7 +373,8 @@ class Encoding:
         return cls.CPU_VECTOR_WIDTH if pw >= 16 else 4
 
     def __init__(self, config: EncodingConfig | None = None, queue=None, local_size: int | None = None,
-                 vector_width: int | None = None, backward_vector_width: int | None = None):
+                 vector_width: int | None = None, backward_vector_width: int | None = None,
+                 half_decode: str | None = None):
         self.config = config if config is not None else EncodingConfig()
         if not isinstance(self.config, EncodingConfig):
             raise TypeError(f"config must be an EncodingConfig, got {type(self.config).__name__}")
@@ -378,8 +389,14 @@ class Encoding:
                 raise ValueError(f"{name} must be 1, 2, 4 or 8, got {v!r}")
         self.vector_width = int(vector_width)
         self.backward_vector_width = int(backward_vector_width)
+        if half_decode is None:
+            half_decode = "bits" if self.info.is_cpu else "vload_half"
+        if half_decode not in HALF_DECODES:
+            raise ValueError(f"half_decode must be one of {HALF_DECODES}, got {half_decode!r}")
+        self.half_decode = half_decode
         defs = self.config.defines()
-        self.program = runtime.build_program(self.queue, "encoding.cl", dict(defs, VEC=self.vector_width))
+        self.program = runtime.build_program(self.queue, "encoding.cl", dict(
+            defs, VEC=self.vector_width, HALF_BITS=int(half_decode == "bits")))
         self.program_bwd = runtime.build_program(self.queue, "encoding.cl",
                                                  dict(defs, VEC=self.backward_vector_width))
         ls = self.DEFAULT_LOCAL_SIZE if local_size is None else int(local_size)
