@@ -62,8 +62,8 @@ Float16 tables (``table_dtype = "float16"``, mixed precision as tiny-cuda-nn's h
     trains on them unchanged.  Queries read a float16 copy: the float32 values rounded to the
     nearest float16, ties to even (``vstore_half_rte``; NumPy ``astype(float16)``, the twin
     :func:`round_tables_half`), made by the ``tables_to_half`` kernel whenever the float32
-    tables changed, read back exactly with ``vload_half`` (core OpenCL 1.2, no
-    ``cl_khr_fp16``).  A value beyond ±65504 would overflow: the conversion raises
+    tables changed, read back exactly (``Encoding.half_decode``: integer operations on the
+    16-bit patterns on CPUs, ``vload_half`` elsewhere; core OpenCL 1.2, no ``cl_khr_fp16``).  A value beyond ±65504 would overflow: the conversion raises
     ``FloatingPointError`` instead of answering with infinities.  The encoded features then
     go through the same float32 arithmetic, so a float16 query equals the float32 query of
     the rounded tables bit for bit.  Model bytes count 2 bytes per table value.
@@ -529,7 +529,8 @@ class Encoding:
         """Enqueue ψ for ``points (N,P,3)`` into ``inputs[:, col:col+n_output_dims(P)]``.
 
         ``params``: the model's flat float32 buffer (``pyopencl.array.Array`` or Buffer), or a
-        float16 ``pyopencl.array.Array`` of tables (:meth:`to_half`; read with ``vload_half``);
+        float16 ``pyopencl.array.Array`` of tables (:meth:`to_half`; decoded as
+        ``half_decode`` says);
         ``offset``: this encoding's block offset in values.  ``points`` and ``valid`` may be
         host arrays (checked: finite, shapes) or device arrays (shapes and dtypes checked;
         non-finite coordinates are not scanned for, they clamp as documented).  Returns the
