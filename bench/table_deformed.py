@@ -18,7 +18,8 @@ magnitude (``bench/results/triptychs/``):
 * ``<scene>_<family>.png``: rest | exact | the three presets side by side.
 
 Also ``bench/results/table_deformed.png`` (bar chart) and the JSON
-(``bench/results/table_deformed.json``).  Models are cached in ``out/bench_models``
+(``bench/results/table_deformed.json``; other recipes than v1:
+``table_deformed_<recipe>.json`` / ``.png``).  Models are cached in ``out/bench_models``
 (``table_static.py``'s twist models are reused when the settings match; ``stability.py``'s
 magnitude sweep reuses these).
 
@@ -112,8 +113,11 @@ def parse_args(argv=None):
     if bad:
         p.error(f"unknown preset(s) {bad}; presets: {', '.join(PRESETS)}")
     cfg.update(seed=a.seed, cache=not a.no_cache, quick=a.quick, recipe=a.recipe)
+    # recipes other than v1 get their own file (as their triptychs get their own folder), so
+    # a run of one recipe never overwrites another's results
     default_out = RESULTS / ("tmp/table_deformed_quick.json" if a.quick else
-                             "table_deformed.json")
+                             "table_deformed.json" if a.recipe == "v1" else
+                             f"table_deformed_{a.recipe}.json")
     cfg["out"] = Path(a.out) if a.out else default_out
     return cfg
 
