@@ -272,9 +272,12 @@ class NeuralField:
         self._loss_out = None
         self._mid = None      # midpoint scratch (grown, never shrunk)
         # float16 tables (EncodingConfig.table_dtype): the query copy of the float32 tables,
-        # remade by _query_tables whenever they changed since (train step, set_params)
+        # remade by _query_tables whenever they changed since (train step, set_params): each
+        # change bumps _tables_gen (_tables_changed), and the copy remembers the generation
+        # it was made from
         self._tables16 = None
-        self._tables16_stale = True
+        self._tables_gen = 0
+        self._tables16_gen = -1
         import threading
 
         self._tables16_lock = threading.Lock()
@@ -373,7 +376,7 @@ class NeuralField:
         a = a.copy()
         a[~self._block_mask()] = 0.0
         self.store.set_all(a)
-        self._tables16_stale = True
+        self._tables_changed()
 
     def query_params(self) -> np.ndarray:
         """Host float32 copy of the flat buffer as the queries use it: :meth:`get_params`,
@@ -387,16 +390,24 @@ class NeuralField:
             p[b.offset:b.end] = round_tables_half(p[b.offset:b.end])
         return p
 
+    def _tables_changed(self):
+        """The float32 tables changed (their update is enqueued): the float16 copy is stale.
+        Bumped after the change, so a copy whose conversion was enqueued before it (in-order
+        queue) was made from the old tables and is remade; one enqueued after it saw them."""
+        with self._tables16_lock:
+            self._tables_gen += 1
+
     def _query_tables(self):
         """``(buffer, offset)`` of the tables the inference path reads: the float32 block, or
         the float16 copy (remade here, waiting for it, when the float32 tables changed)."""
         if self.table_dtype != "float16":
             return self.store.params, self._off_enc
         with self._tables16_lock:
-            if self._tables16_stale or self._tables16 is None:
+            gen = self._tables_gen
+            if self._tables16_gen != gen or self._tables16 is None:
                 self._tables16 = self.encoding.to_half(self.store.params, self._off_enc,
                                                        self._tables16)
-                self._tables16_stale = False
+                self._tables16_gen = gen
             return self._tables16, 0
 
     def _block_mask(self):
@@ -632,7 +643,6 @@ class NeuralField:
         b = self._scratch("train", n)
         st = self.store
         st.zero_grad()
-        self._tables16_stale = True    # the step changes the float32 tables
         pe, ve = self._enqueue_inputs(points, valid, flags, b["inputs"], train=True)
         self.network.train_step(self.loss, st.params, st.grads, b["inputs"], targets, labels,
                                 mlp_offset=self._off_mlp, loss_offset=self._off_loss,
@@ -641,6 +651,7 @@ class NeuralField:
         self.encoding.backward(st.grads, self._off_enc, pe, b["d_inputs"], 0, ve,
                                mode=self.grad_mode)
         self.optimizer.step(loss=self._loss_out)
+        self._tables_changed()   # after the update is enqueued: a copy made since sees it
         return self._loss_out
 
     def train_step(self, points, valid, flags, targets, labels, step_weight=None) -> StepTerms:
