@@ -1,6 +1,6 @@
 """Quickstart: train one deformation-aware NIF and check it on a pose it never saw.
 
-    python examples/quickstart.py                 # ~3 minutes on a 2-core CPU (PoCL)
+    python examples/quickstart.py                 # 2.5-5 minutes on a 2-core CPU (PoCL)
     python examples/quickstart.py --quick         # seconds (tiny: R=16, 100 steps)
 
 The bundled ``default`` scene (a column with rings and a sphere, four materials) under the
@@ -55,7 +55,8 @@ def parse_args(argv=None):
 
 
 # Full-run settings, chosen so the whole script (training ~2.5 min, rest ~20 s) stays within
-# 3 minutes on the 2-core development machine (PoCL CPU); see the README's figures.
+# 3 minutes on the 2-core development machine (PoCL CPU) at its usual speed; on 2026-12-22
+# that shared machine ran ~2x slower and the full run took 300 s (README's figures).
 FULL = dict(resolution=32, steps=2000, batch_size=8192, eval_poses=8, eval_rays=8192, size=256)
 QUICK = dict(resolution=16, steps=100, batch_size=4096, eval_poses=2, eval_rays=1000, size=48)
 
