@@ -194,7 +194,7 @@ NIF_INLINE void load_points(const __global float *points, int base, int total,
  * and one more exponent step minus 2^-14 gives m * 2^-24 exactly (Sterbenz: the difference
  * of two floats within a factor 2); the sign bit goes back on last.  PoCL's vload_half, one
  * scalar call per value, made the float16 forward 4-6x slower than the float32 one; this
- * decode 1.6x (bench/bench_half_decode.py, README). */
+ * decode 1.5x (bench/bench_half_decode.py, README). */
 NIF_INLINE vfloat half_bits_to_vfloat(const vuint h)
 {
     const vuint u = ((h & 0x7fffu) << 13) + 0x38000000u;
@@ -287,7 +287,6 @@ NIF_INLINE void forward_block(const __global float *tabf, const __global ushort 
         }
     }
 }
-
 
 __kernel void encode_forward(const __global float *params, const int offset,
                              const __global float *points,

@@ -17,7 +17,8 @@ header's ``params.count`` counts both, ``params.layout`` is the main field's and
 ``albedo_params`` (``count``, ``layout``, ``field_config``) the albedo field's; files
 without ``albedo_params`` are models without one.  Float16 tables
 (``EncodingConfig.table_dtype``) are stored as the float32 values of their float16 rounding
-(exact), so such a file holds 2 bytes a table value more than ``Model.nbytes`` counts.  It is written atomically (temp file + ``os.replace``).  Loading
+(exact), so such a file holds 2 bytes a table value more than ``Model.nbytes`` counts.  It
+is written atomically (temp file + ``os.replace``).  Loading
 checks, in order: size, magic, format version, declared sizes, checksum, then that the
 configs rebuild a network with exactly the stored parameter layout; any failure raises
 :class:`ModelFileError` (a ``ValueError``) saying what is wrong.

@@ -205,12 +205,10 @@ class Model:
         Config, voxels, mesh, seed and training info are this model's; the optimizer state
         is fresh.  Raises ``FloatingPointError`` when a table value overflows float16."""
         from .config import half_tables
-        from ..nn.encoding import TABLE_DTYPES, round_tables_half
+        from ..nn.encoding import round_tables_half
 
-        if dtype not in TABLE_DTYPES:
-            raise ValueError(f"dtype must be one of {tuple(TABLE_DTYPES)}, got {dtype!r}")
         with self._lock:
-            cfg = half_tables(self.config, dtype)
+            cfg = half_tables(self.config, dtype)   # EncodingConfig checks dtype
             m = type(self)(None, self.deformation, cfg, self.queue, seed=self.seed,
                            _voxels=self.voxels, _transform=self.transform,
                            _n_materials=self.n_materials, _material_names=self.material_names)

@@ -17,8 +17,8 @@ traversal state and output; then, while rays are active, one iteration is
    distance spaces), kept when ``tmin < t < tmax``, and for :meth:`trace` its deformed normal
    (``J^{-T}`` of the rest normal, :func:`nif_cl.rt.windows.rest_to_deformed_normal`), albedo and
    material (with a separate albedo field the hit keeps its window, and the field is asked
-   once per hit ray at the end of the chunk); an undecided ray whose traversal goes on is appended to the next active list
-   (a device counter).
+   once per hit ray at the end of the chunk); an undecided ray whose traversal goes on is
+   appended to the next active list (a device counter).
 
 The host enqueues and reads a 16-byte counter block twice per iteration (the number of window
 rows to infer, the next list's length, error counters) and the per-ray outputs once per chunk.  Every buffer is pooled in the engine

@@ -63,7 +63,8 @@ Float16 tables (``table_dtype = "float16"``, mixed precision as tiny-cuda-nn's h
     nearest float16, ties to even (``vstore_half_rte``; NumPy ``astype(float16)``, the twin
     :func:`round_tables_half`), made by the ``tables_to_half`` kernel whenever the float32
     tables changed, read back exactly (``Encoding.half_decode``: integer operations on the
-    16-bit patterns on CPUs, ``vload_half`` elsewhere; core OpenCL 1.2, no ``cl_khr_fp16``).  A value beyond ±65504 would overflow: the conversion raises
+    16-bit patterns on CPUs, ``vload_half`` elsewhere; core OpenCL 1.2, no
+    ``cl_khr_fp16``).  A value beyond ±65504 would overflow: the conversion raises
     ``FloatingPointError`` instead of answering with infinities.  The encoded features then
     go through the same float32 arithmetic, so a float16 query equals the float32 query of
     the rounded tables bit for bit.  Model bytes count 2 bytes per table value.
@@ -203,8 +204,8 @@ class EncodingConfig(Config):
         if not _is_real(self.init_scale) or not math.isfinite(self.init_scale) or self.init_scale < 0:
             raise ValueError(f"EncodingConfig.init_scale must be a finite number >= 0, got {self.init_scale!r}")
         if self.table_dtype not in TABLE_DTYPES:
-            raise ValueError(f"EncodingConfig.table_dtype must be one of {TABLE_DTYPES}, got "
-                             f"{self.table_dtype!r}")
+            raise ValueError(f"EncodingConfig.table_dtype must be one of "
+                             f"{tuple(TABLE_DTYPES)}, got {self.table_dtype!r}")
         if self.grad_mode not in GRAD_MODES:
             raise ValueError(f"EncodingConfig.grad_mode must be one of {GRAD_MODES}, got {self.grad_mode!r}")
         top = self.resolution(self.n_levels - 1)
@@ -354,7 +355,7 @@ class Encoding:
     ``DEFAULT_LOCAL_SIZE`` = 64, clipped to the device limit; 16–256 run alike on PoCL).
     ``half_decode``: how float16 tables are read (:data:`HALF_DECODES`; default ``"bits"`` on
     CPU devices — PoCL's ``vload_half`` made the float16 forward 4–6× slower than the float32
-    one there, ``"bits"`` 1.6× (``bench/bench_half_decode.py``) — and ``"vload_half"``
+    one there, ``"bits"`` 1.5× (``bench/bench_half_decode.py``) — and ``"vload_half"``
     elsewhere, where GPUs convert in hardware); both are exact, so the outputs do not
     depend on it.
     """

@@ -279,10 +279,6 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1,
     (:func:`nif_cl.model.config.half_tables`; training keeps a float32 master copy)."""
     from ..nn.field import FieldConfig
     from ..model.config import half_tables, preset, versioned_field
-    from ..nn.encoding import TABLE_DTYPES
-
-    if table_dtype not in TABLE_DTYPES:
-        raise ValueError(f"table_dtype must be one of {TABLE_DTYPES}, got {table_dtype!r}")
 
     if preset_version in (4, 5):
         raise ValueError(f"autosize searches the geometry field; preset version "
@@ -306,7 +302,7 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1,
     fc = versioned_field(fc, preset_version)
     cfg = preset("proposed", preset_version, resolution=knobs.resolution, field=fc,
                  segments_per_query=knobs.segments_per_query)
-    return cfg if table_dtype == "float32" else half_tables(cfg, table_dtype)
+    return half_tables(cfg, table_dtype)   # EncodingConfig checks table_dtype
 
 
 def config_nbytes(config, n_materials=1) -> int:
@@ -524,7 +520,8 @@ def autosize(mesh, deformation, target_normal_deg=15.0, target_distance_voxels=0
     from ..nn.encoding import TABLE_DTYPES
 
     if table_dtype not in TABLE_DTYPES:
-        raise ValueError(f"table_dtype must be one of {TABLE_DTYPES}, got {table_dtype!r}")
+        raise ValueError(f"table_dtype must be one of {tuple(TABLE_DTYPES)}, got "
+                         f"{table_dtype!r}")
     tcfg = default_train_config(seed=seed) if train_config is None else train_config
     if not isinstance(tcfg, TrainConfig):
         raise TypeError(f"train_config must be a TrainConfig, got {type(tcfg).__name__}")
@@ -726,8 +723,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-default", action="store_true",
                     help="do not train the paper default for comparison")
     ap.add_argument("--preset-version", type=int, default=1,
-                    help="the proposed preset's version of every trial (1, 2 or 3; 4's "
-                         "albedo field is not searched)")
+                    help="the proposed preset's version of every trial (1, 2 or 3; 4's and "
+                         "5's albedo field is not searched: 5's float16 tables are "
+                         "--table-dtype float16)")
     ap.add_argument("--table-dtype", default="float32", choices=("float32", "float16"),
                     help="hash-table storage of every trial (float16: half the table bytes; "
                          "training keeps a float32 master copy)")
