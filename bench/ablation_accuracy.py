@@ -14,7 +14,9 @@ same poses and rays):
   figures of the linearized ground truth alone (what the network is trained towards);
 * per image: a ``--image`` square render of one held-out pose against the exact mesh:
   isolated holes per million hit pixels and the normal error p95
-  (``metrics.image_metrics``);
+  (``metrics.image_metrics``) of the plain render (``hole_threshold=None``), and the
+  isolated holes and false-hit pixels of the same render with the hole pass
+  (``render(..., hole_threshold=DEFAULT_HOLE_THRESHOLD)``);
 * model bytes, query rays/s on the evaluation rays, training wall time.
 
 Writes ``bench/results/ablation_accuracy.json`` (``--out``) and prints a markdown table.
@@ -53,6 +55,10 @@ Rows (``--rows``):
   tables rounded to float16; half the table bytes.
 * ``T15``: the main field's tables at 2^15 entries instead of 2^16 (with ``afield``: about
   the default model's bytes in all).
+* ``Fd4``: the main field's hash grid with 4 features per entry instead of 3 (with
+  ``afield+f16``: 1549 KB, under the default's 1645 KB).
+* ``occ2``, ``occ1.5``, ...: the occlusion task's priority in the uncertainty weighting
+  (``LossConfig.task_priorities[0]``) instead of 1.
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -93,7 +99,8 @@ EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+grazing+mid", "cosine+mid", "cosine+grazing+mid+alb2",
               "cosine+grazing+mid+alb3", "cosine+grazing+mid+alb4",
               "cosine+grazing+mid+afield", "cosine+grazing+mid+afield+T15",
-              "cosine+grazing+mid+afield+f16", "cosine+grazing+mid+f16")
+              "cosine+grazing+mid+afield+f16", "cosine+grazing+mid+f16",
+              "cosine+grazing+mid+afield+f16+Fd4", "cosine+grazing+mid+afield+f16+occ2")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -136,6 +143,14 @@ def row_configs(name, resolution, steps):
             cfg = dataclasses.replace(cfg, albedo_field=af)
         elif part == "f16":
             cfg = half_tables(cfg)
+        elif part == "Fd4":
+            enc = dataclasses.replace(cfg.field.encoding, n_features_per_level=4)
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
+        elif part.startswith("occ") and part[3:].replace(".", "", 1).isdigit():
+            loss = cfg.field.loss
+            pr = (float(part[3:]),) + tuple(loss.task_priorities[1:])
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(
+                cfg.field, loss=dataclasses.replace(loss, task_priorities=pr)))
         elif part == "T15":
             enc = dataclasses.replace(cfg.field.encoding, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
@@ -199,10 +214,16 @@ def measure(model, poses, rays, refs, cam, img_ref):
     lin = {k: float(np.mean([r[1][k] for r in rows])) for k in KEYS}
     lin["normal_deg_p95"] = p95(ang_lin)
     out["query_rays_per_s"] = sum(len(r[0]) for r in rays) / t_query
-    img = render.render(model, cam, poses[0])
+    img = render.render(model, cam, poses[0], hole_threshold=None)
     im = render.image_metrics(img, img_ref, 1.0 / R)
     out.update({f"image_{k}": v for k, v in im.items()})
     out["isolated_holes_per_million"] = im["isolated_holes_per_million"]
+    # the same image with the render's hole pass (its default threshold)
+    img = render.render(model, cam, poses[0], hole_threshold=render.DEFAULT_HOLE_THRESHOLD)
+    im = render.image_metrics(img, img_ref, 1.0 / R)
+    out["isolated_holes_per_million_hole_pass"] = im["isolated_holes_per_million"]
+    out["image_false_hit_pixels_hole_pass"] = int((img.hit & ~img_ref.hit).sum())
+    out["image_filled_pixels"] = int(img.filled.sum())
     return out, lin
 
 
@@ -210,7 +231,8 @@ def report(name, m, lin):
     print(f"{name:>16}: normal {m['normal_deg']:.2f} (p95 {m['normal_deg_p95']:.1f}) deg, "
           f"distance {m['distance_mae_voxels']:.3f} vox, hit {m['hit_accuracy']:.4f}, false "
           f"miss {m['false_miss_rate']:.4f}, false hit {m['false_hit_rate']:.4f}, holes/M "
-          f"{m['isolated_holes_per_million']:.0f}, albedo PSNR {m['albedo_psnr']:.1f}, "
+          f"{m['isolated_holes_per_million']:.0f} (hole pass "
+          f"{m.get('isolated_holes_per_million_hole_pass', float('nan')):.0f}), albedo PSNR {m['albedo_psnr']:.1f}, "
           f"material {m['material_accuracy']:.3f}, {m['model_bytes'] / 1e3:.0f} KB, "
           f"{m['query_rays_per_s'] / 1e3:.0f} k rays/s, train {m['train_s']:.0f} s | "
           f"linearized: normal {lin['normal_deg']:.2f}, hit {lin['hit_accuracy']:.4f}",

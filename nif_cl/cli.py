@@ -46,6 +46,7 @@ CLI_DEFORMATIONS = ("twist", "bend", "taper", "stretch", "wave", "skinning")
 #: query results, reference, error maps and previews in memory at once, a few hundred
 #: bytes a pixel (about 8 GiB at this bound).
 from .evaluation.camera import MAX_RENDER_PIXELS  # noqa: E402  (one bound for Camera and the CLI)
+from .evaluation.metrics import DEFAULT_HOLE_THRESHOLD  # noqa: E402
 
 
 class UserError(ValueError):
@@ -280,6 +281,19 @@ def _camera_for(model, thetas, width, height, azimuth, elevation):
                         width=width, height=height)
 
 
+def parse_hole_threshold(text) -> float | None:
+    """``--hole-threshold``: a number in (0, 1), or ``none`` (no hole pass)."""
+    if str(text).strip().lower() == "none":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise UserError(f"--hole-threshold {text!r} is neither a number nor 'none'") from None
+    if not 0.0 < v < 1.0:
+        raise UserError(f"--hole-threshold must be in (0, 1) or 'none', got {text!r}")
+    return v
+
+
 def _positive_int(text):
     try:
         v = int(text)
@@ -463,6 +477,7 @@ def _cmd_render(args) -> int:
     q = select_device(args.device)
     if args.keyframes is not None and args.pose is not None:
         raise UserError("give --pose or --keyframes, not both")
+    hole = parse_hole_threshold(args.hole_threshold)
     model = load_model(args.model, q, mesh=args.mesh)
     deformation = model.deformation
     rest = model.mesh  # the rest-cube mesh when --mesh was given
@@ -477,7 +492,8 @@ def _cmd_render(args) -> int:
         cam = _camera_for(model, deformation.interpolate(keys, ts), args.width, args.height,
                           args.azimuth, args.elevation)
         t0 = time.perf_counter()
-        r = render.render_animation(model, cam, keys, args.frames, out, mesh=rest, queue=q)
+        r = render.render_animation(model, cam, keys, args.frames, out, mesh=rest, queue=q,
+                                    hole_threshold=hole)
         print(f"rendered {args.frames} frames ({args.width}x{args.height}) in "
               f"{time.perf_counter() - t0:.1f} s; animated preview {out / 'frame.gif'}")
         print(f"wrote {len(r['files'])} files to {out}")
@@ -486,10 +502,12 @@ def _cmd_render(args) -> int:
              else np.asarray(deformation.default_theta(), np.float64))
     cam = _camera_for(model, theta, args.width, args.height, args.azimuth, args.elevation)
     t0 = time.perf_counter()
-    img = render.render(model, cam, theta)
+    img = render.render(model, cam, theta, hole_threshold=hole)
     dt = time.perf_counter() - t0
+    filled = "" if hole is None else \
+        f"; the hole pass filled {int(img.filled.sum())} isolated misses"
     print(f"rendered pose {np.round(theta, 4).tolist()} at {args.width}x{args.height} in "
-          f"{dt:.2f} s ({args.width * args.height / dt:.3g} rays/s)")
+          f"{dt:.2f} s ({args.width * args.height / dt:.3g} rays/s){filled}")
     if rest is not None:
         ref = render.render_reference(rest, deformation, theta, cam, queue=q)
         files = render.write_comparison(img, ref, out, "render", 1.0 / R)
@@ -619,6 +637,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--elevation", type=float, default=20.0)
     r.add_argument("--mesh", default=None,
                    help="also render the exact deformed mesh and error maps")
+    r.add_argument("--hole-threshold", default=str(DEFAULT_HOLE_THRESHOLD),
+                   metavar="P|none",
+                   help="the hole pass: isolated misses (>= 5 of 8 neighbours hit) are traced "
+                   "again deciding at p(hit) > P (default: %(default)s); 'none': no pass, "
+                   "every pixel its ray's "
+                   "plain answer")
     r.set_defaults(func=_cmd_render)
 
     i = sub.add_parser("info", parents=[common], help="configs, memory, device of a model")

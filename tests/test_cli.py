@@ -87,6 +87,12 @@ def test_render_pose_with_reference(trained, capsys, tmp_path):
     ch = images.read_exr(out_dir / "render_ref.exr")
     assert ch["hit"].shape[:2] == (16, 24)
     assert ch["hit"].max() == 1.0  # the camera frames the object: some pixels hit
+    assert "the hole pass filled" in out
+    # --hole-threshold none: no pass, each pixel its ray's plain answer
+    rc, out, err = _run(["render", str(model), "--pose", "1.2", "--out", str(tmp_path / "n"),
+                         "--width", "24", "--height", "16", "--hole-threshold", "none"], capsys)
+    assert rc == 0, err
+    assert "hole pass" not in out
 
 
 def test_render_animation(trained, capsys, tmp_path):
@@ -126,6 +132,10 @@ def _error_cases(tmp_path, model):
                               str(tmp_path / "r")], "numbers"),
         "bad keyframe": (["render", str(model), "--keyframes", "1;2,3", "--out",
                           str(tmp_path / "r")], "keyframes pose 1"),
+        "bad hole threshold": (["render", str(model), "--hole-threshold", "1.5", "--out",
+                                str(tmp_path / "r")], "(0, 1) or 'none'"),
+        "hole threshold not a number": (["render", str(model), "--hole-threshold", "x",
+                                         "--out", str(tmp_path / "r")], "neither a number"),
         "wrong mesh": (["eval", str(model), "--mesh", "teapot", "--poses", "1", "--rays", "10"],
                        "not the mesh this model was built from"),
         "no mesh for eval": (["eval", str(model), "--poses", "1", "--rays", "10"], None),

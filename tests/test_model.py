@@ -422,3 +422,65 @@ def test_hit_threshold_config(model):
         model.config = base_cfg
     with pytest.raises(ValueError, match="hit_threshold must be a number in"):
         dataclasses.replace(base_cfg, hit_threshold=0.0)
+
+
+def test_per_call_hit_threshold(model):
+    """trace/occluded(hit_threshold=x) answer exactly what a model whose
+    config.hit_threshold is x answers (bit for bit), leave the config and its engine alone,
+    keep at most MAX_EXTRA_ENGINES extra engines, and refuse values outside (0, 1)."""
+    rng = np.random.default_rng(43)
+    theta = np.array([0.6])
+    o, d, tmin, _ = rays_for(model, theta, 1500, rng, (0.6, 0.2, 0.2))
+    base_cfg = model.config
+    main_engine = model.query_engine()
+    a = model.trace(o, d, theta, tmin=tmin, hit_threshold=0.2)
+    occ = model.occluded(o, d, theta, tmin=tmin, hit_threshold=0.2)
+    assert model.config is base_cfg and model.query_engine() is main_engine
+    try:
+        model.config = dataclasses.replace(base_cfg, hit_threshold=0.2)
+        b = model.trace(o, d, theta, tmin=tmin)
+        b_occ = model.occluded(o, d, theta, tmin=tmin)
+    finally:
+        model.config = base_cfg
+    for k in ("hit", "t", "normal", "albedo", "material"):
+        assert np.array_equal(a[k], b[k]), k
+    assert np.array_equal(occ, b_occ) and np.array_equal(occ, a["hit"])
+    plain = model.trace(o, d, theta, tmin=tmin)
+    same = model.trace(o, d, theta, tmin=tmin, hit_threshold=base_cfg.hit_threshold)
+    assert np.array_equal(plain["t"], same["t"]) and np.array_equal(plain["hit"], same["hit"])
+    assert (a["hit"] | ~plain["hit"]).all()      # a hit at 0.5 stays a hit at 0.2
+    for thr in (0.1, 0.15, 0.25, 0.3, 0.35, 0.4):
+        model.occluded(o[:64], d[:64], theta, hit_threshold=thr)
+    assert len(model._extra_engines) == Model.MAX_EXTRA_ENGINES
+    assert list(model._extra_engines) == [float(np.float32(x)) for x in (0.25, 0.3, 0.35, 0.4)]
+    for bad in (0.0, 1.0, -0.1, True, "0.3", float("nan")):
+        with pytest.raises(ValueError, match="hit_threshold must be None or a number in"):
+            model.trace(o[:4], d[:4], theta, hit_threshold=bad)
+
+
+def test_render_hole_pass_on_a_model(model, saved):
+    """render()'s hole pass on a real model: pixels it did not fill are the plain render's
+    (hole_threshold=None) bit for bit, and each filled pixel is exactly
+    model.trace(..., hit_threshold=DEFAULT_HOLE_THRESHOLD) of its ray; the pass only ever
+    adds hits, at pixels that missed."""
+    from nif_cl.evaluation import render
+    from nif_cl.evaluation.camera import Camera
+
+    theta = np.array([0.8])
+    cam = Camera(eye=(0.5, -1.2, 0.7), target=(0.5, 0.5, 0.5), fov_deg=45, width=40,
+                 height=36)
+    plain = render.render(model, cam, theta, hole_threshold=None)
+    auto = render.render(model, cam, theta)
+    assert plain.filled is not None and not plain.filled.any()
+    f = auto.filled
+    assert not (f & plain.hit).any() and (auto.hit == (plain.hit | f)).all()
+    for k in ("hit", "t", "normal", "albedo", "material"):
+        assert np.array_equal(getattr(auto, k)[~f], getattr(plain, k)[~f]), k
+    o, d = cam.rays()
+    q = model.trace(o, d, theta, hit_threshold=render.DEFAULT_HOLE_THRESHOLD)
+    lo = render.Image.from_query(q, cam)
+    for k in ("hit", "t", "normal", "albedo", "material"):
+        assert np.array_equal(getattr(auto, k)[f], getattr(lo, k)[f]), k
+    # (``saved`` trained the model 40 steps) a few isolated misses are filled at this size,
+    # so the checks above are not vacuous
+    assert render._isolated_misses(plain.hit).any() and f.any()

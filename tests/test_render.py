@@ -95,3 +95,74 @@ def test_render_streams_in_tiles_with_the_same_image():
         cam.rays(rows=(3, 40))
     with pytest.raises(ValueError, match="tile_pixels"):
         render.render(SphereModel(), cam, np.array([1.0]), tile_pixels=0)
+
+
+class ThresholdSphere(SphereModel):
+    """The sphere with a per-pixel p(hit): a sphere ray hits when its pixel's p exceeds the
+    threshold (0.5 unless the call gives ``hit_threshold``).  Records each call's rays and
+    threshold."""
+
+    def __init__(self, camera, p):
+        o, d = camera.rays()
+        self.pixel = {d[i].tobytes(): i for i in range(d.shape[0])}
+        self.p = np.asarray(p, np.float64).ravel()
+        self.calls = []
+
+    def trace(self, o, d, theta, hit_threshold=None):
+        thr = 0.5 if hit_threshold is None else hit_threshold
+        idx = np.array([self.pixel[x.tobytes()] for x in d], dtype=np.int64)
+        self.calls.append((idx, hit_threshold))
+        q = super().trace(o, d, theta)
+        keep = self.p[idx] > thr
+        q["hit"] = q["hit"] & keep
+        q["t"] = np.where(q["hit"], q["t"], np.inf)
+        return q
+
+
+def test_hole_pass_fills_isolated_misses_only():
+    """render(hole_threshold=x): a miss with >= 5 of its 8 neighbours hits is traced again
+    deciding at x; a 3x3 block of misses fills from its corners inwards over the passes
+    (corners 5 hit neighbours, then edges, then the centre); a miss whose p is below x stays
+    a miss, as do misses with fewer hit neighbours (the silhouette); each pixel is retried
+    once; the filled pixels' answers are the model's at that threshold; hole_threshold=None
+    is the plain render; bad values are refused."""
+    cam = Camera(eye=(0.5, -1.5, 0.5), target=(0.5, 0.5, 0.5), fov_deg=20, width=41, height=41)
+    full = render.render(SphereModel(), cam, np.array([1.0]))
+    assert not full.filled.any()
+    p = np.full((41, 41), 0.9)
+    p[20, 20] = 0.07                                             # one speckle, recoverable
+    p[12, 26] = 0.01                                             # one speckle, not at 0.05
+    p[24:27, 12:15] = 0.07                                       # a 3x3 block
+    assert full.hit[20, 20] and full.hit[12, 26] and full.hit[24:27, 12:15].all()
+    m = ThresholdSphere(cam, p)
+    plain = render.render(m, cam, np.array([1.0]), hole_threshold=None)
+    assert len(m.calls) == 1 and not plain.filled.any()
+    m = ThresholdSphere(cam, p)
+    auto = render.render(m, cam, np.array([1.0]))              # "auto": not a Model, no pass
+    assert len(m.calls) == 1 and np.array_equal(auto.hit, plain.hit)
+    assert not plain.hit[20, 20] and not plain.hit[24:27, 12:15].any()
+    m = ThresholdSphere(cam, p)
+    img = render.render(m, cam, np.array([1.0]), hole_threshold=0.05)
+    want = np.zeros((41, 41), bool)
+    want[20, 20] = True
+    want[24:27, 12:15] = True
+    assert np.array_equal(img.filled, want)
+    assert np.array_equal(img.hit, full.hit & ~(p == 0.01))
+    for k in ("t", "normal", "albedo", "material"):
+        a, b = getattr(img, k), getattr(full, k)
+        assert np.array_equal(a[img.hit], b[img.hit]), k
+    # the passes: the first retries the single speckles and the block's 4 corners, then its
+    # 4 edges, then its centre; nothing is retried twice, and no call decides at 0.5 but the
+    # first
+    passes = [set(idx.tolist()) for idx, thr in m.calls[1:]]
+    assert [thr for _, thr in m.calls] == [None, 0.05, 0.05, 0.05]
+    px = lambda y, x: y * 41 + x  # noqa: E731
+    assert passes[0] == {px(20, 20), px(12, 26), px(24, 12), px(24, 14), px(26, 12), px(26, 14)}
+    assert passes[1] == {px(24, 13), px(25, 12), px(25, 14), px(26, 13)}
+    assert passes[2] == {px(25, 13)}
+    # silhouette misses are never retried: every retried pixel is a sphere pixel here
+    retried = np.array(sorted(set().union(*passes)))
+    assert full.hit.ravel()[retried].all()
+    for bad in (0.0, 1.0, "x", True, -1):
+        with pytest.raises(ValueError, match="hole_threshold"):
+            render.render(m, cam, np.array([1.0]), hole_threshold=bad)

@@ -59,6 +59,9 @@ IMAGE_METRIC_NAMES = ("isolated_holes", "isolated_holes_per_million", "normal_de
 
 #: a false miss is an isolated hole when at least this many of its 8 neighbours are hits
 HOLE_MIN_NEIGHBOURS = 5
+#: the render's hole pass (:func:`nif_cl.evaluation.render.render`): an isolated miss is
+#: traced again deciding at this ``p(hit)``
+DEFAULT_HOLE_THRESHOLD = 0.05
 
 
 def isolated_holes(pred_hit, ref_hit, min_neighbours: int = HOLE_MIN_NEIGHBOURS) -> np.ndarray:

@@ -35,6 +35,8 @@ class Image:
     normal: np.ndarray
     albedo: np.ndarray
     material: np.ndarray
+    #: ``(H, W) bool`` or ``None``: pixels that :func:`render`'s hole pass made hits
+    filled: np.ndarray | None = None
 
     @classmethod
     def from_query(cls, q: dict, camera: Camera) -> "Image":
@@ -80,33 +82,94 @@ class Image:
 #: pixels per tile of :func:`render` (its rays and query results exist one tile at a time)
 RENDER_TILE_PIXELS = 1 << 18
 
+#: the hole pass's threshold: an isolated miss is traced again deciding at this ``p(hit)``
+DEFAULT_HOLE_THRESHOLD = metrics.DEFAULT_HOLE_THRESHOLD
+#: at most this many hole passes (a filled pixel can make a neighbouring miss isolated)
+HOLE_PASSES = 3
 
-def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS, **kw) -> Image:
+
+def _isolated_misses(hit: np.ndarray, min_neighbours: int = metrics.HOLE_MIN_NEIGHBOURS):
+    """``(H, W) bool``: misses at least ``min_neighbours`` of whose 8 neighbours are hits
+    (pixels outside the image count as misses): the speckles of
+    :func:`nif_cl.evaluation.metrics.isolated_holes`, seen from the image alone."""
+    pad = np.pad(hit, 1).astype(np.int32)
+    H, W = hit.shape
+    count = sum(pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
+                for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
+    return ~hit & (count >= int(min_neighbours))
+
+
+def _store(img: Image, rows, cols, q) -> np.ndarray:
+    """Write query results ``q`` into pixels ``(rows, cols)`` of ``img``; returns their hits."""
+    hit = np.asarray(q["hit"], bool)
+    img.hit[rows, cols] = hit
+    img.t[rows, cols] = np.where(hit, np.asarray(q["t"], np.float64), np.inf)
+    img.normal[rows, cols] = np.where(hit[:, None], np.asarray(q["normal"], np.float64), 0.0)
+    img.albedo[rows, cols] = np.where(hit[:, None], np.asarray(q["albedo"], np.float64), 0.0)
+    img.material[rows, cols] = np.where(hit, np.asarray(q["material"]), -1)
+    return hit
+
+
+def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
+           hole_threshold="auto", **kw) -> Image:
     """Render the neural model at pose ``theta`` (one pose; no retraining).
 
     Streamed in tiles of whole rows, about ``tile_pixels`` pixels each: only the image
     (61 bytes a pixel) and one tile's rays and query results are held at a time.  The
-    result does not depend on the tiling (per-ray queries)."""
+    result does not depend on the tiling (per-ray queries).
+
+    **Hole pass** (``hole_threshold``): a pixel that misses while at least
+    ``metrics.HOLE_MIN_NEIGHBOURS`` (5) of its 8 neighbours hit is a speckle unless the
+    surface really has a one-pixel gap there; such pixels are traced again with the model
+    deciding at ``p(hit) > hole_threshold`` instead of ``config.hit_threshold`` (the
+    neighbours are the prior that a lower threshold needs), and their new answers kept.
+    Repeated at most :data:`HOLE_PASSES` times on the misses that became isolated, each
+    pixel retried once.  ``"auto"`` (default): :data:`DEFAULT_HOLE_THRESHOLD` for a
+    :class:`nif_cl.model.Model`, none for other models (an exact tracer has no threshold);
+    ``None``: no hole pass, every pixel exactly ``model.trace`` of its ray; a number in
+    ``(0, 1)``: that threshold (``model.trace`` must take ``hit_threshold=``).
+    ``Image.filled`` marks the pixels the pass turned into hits."""
     if isinstance(tile_pixels, bool) or not isinstance(tile_pixels, (int, np.integer)) or \
             tile_pixels < 1:
         raise ValueError(f"tile_pixels must be a positive integer, got {tile_pixels!r}")
+    if isinstance(hole_threshold, str) and hole_threshold == "auto":
+        from ..model.model import Model
+        hole_threshold = DEFAULT_HOLE_THRESHOLD if isinstance(model, Model) else None
+    elif hole_threshold is not None and (
+            isinstance(hole_threshold, (bool, np.bool_, str)) or
+            not isinstance(hole_threshold, (int, float, np.integer, np.floating)) or
+            not 0.0 < float(hole_threshold) < 1.0):
+        raise ValueError(f"hole_threshold must be 'auto', None or a number in (0, 1), got "
+                         f"{hole_threshold!r}")
     h, w = camera.height, camera.width
     img = Image(hit=np.zeros((h, w), bool), t=np.full((h, w), np.inf),
                 normal=np.zeros((h, w, 3)), albedo=np.zeros((h, w, 3)),
-                material=np.full((h, w), -1, np.int32))
+                material=np.full((h, w), -1, np.int32), filled=np.zeros((h, w), bool))
     rows = max(1, int(tile_pixels) // w)
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         o, d = camera.rays(rows=(r0, r1))
         q = model.trace(o, d, theta, **kw)
-        hit = np.asarray(q["hit"], bool).reshape(r1 - r0, w)
-        img.hit[r0:r1] = hit
-        img.t[r0:r1] = np.where(hit, np.asarray(q["t"], np.float64).reshape(r1 - r0, w), np.inf)
-        img.normal[r0:r1] = np.where(hit[..., None], np.asarray(q["normal"], np.float64)
-                                     .reshape(r1 - r0, w, 3), 0.0)
-        img.albedo[r0:r1] = np.where(hit[..., None], np.asarray(q["albedo"], np.float64)
-                                     .reshape(r1 - r0, w, 3), 0.0)
-        img.material[r0:r1] = np.where(hit, np.asarray(q["material"]).reshape(r1 - r0, w), -1)
+        yy, xx = np.divmod(np.arange((r1 - r0) * w), w)
+        _store(img, yy + r0, xx, q)
+    if hole_threshold is None:
+        return img
+    tried = np.zeros((h, w), bool)
+    for _ in range(HOLE_PASSES):
+        todo = _isolated_misses(img.hit) & ~tried
+        if not todo.any():
+            break
+        tried |= todo
+        ys, xs = np.nonzero(todo)
+        for r0 in range(0, h, rows):      # the same tiles: rays of whole rows, then picked
+            sel = (ys >= r0) & (ys < r0 + rows)
+            if not sel.any():
+                continue
+            r1 = min(h, r0 + rows)
+            o, d = camera.rays(rows=(r0, r1))
+            k = (ys[sel] - r0) * w + xs[sel]
+            q = model.trace(o[k], d[k], theta, hit_threshold=float(hole_threshold), **kw)
+            img.filled[ys[sel], xs[sel]] = _store(img, ys[sel], xs[sel], q)
     return img
 
 
@@ -170,14 +233,16 @@ def write_comparison(pred: Image, ref: Image, directory, stem: str, voxel_size: 
 
 
 def render_animation(model, camera: Camera, keyframes, frames: int, directory, deformation=None,
-                     mesh=None, stem="frame", channel="normal", queue=None) -> dict:
+                     mesh=None, stem="frame", channel="normal", queue=None,
+                     hole_threshold="auto") -> dict:
     """Render a keyframed pose sequence with one model (no retraining).
 
     Poses are ``deformation.interpolate(keyframes, t)`` at ``frames`` uniform times in
     [0, 1] (``deformation`` defaults to ``model.deformation``). Writes numbered EXR/PNG
     frames ``<stem>_0000.exr`` …, and, when ``mesh`` is given, the exact reference beside
     each frame (``<stem>_ref_0000…``) and a side-by-side animated GIF preview
-    ``<stem>.gif`` of ``channel`` (prediction | reference).
+    ``<stem>.gif`` of ``channel`` (prediction | reference).  ``hole_threshold``: as in
+    :func:`render`.
     """
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
@@ -188,7 +253,7 @@ def render_animation(model, camera: Camera, keyframes, frames: int, directory, d
     strips = []
     files = []
     for i, theta in enumerate(np.atleast_2d(poses)):
-        img = render(model, camera, theta)
+        img = render(model, camera, theta, hole_threshold=hole_threshold)
         files += img.write(d, f"{stem}_{i:04d}")
         tiles = [img.previews()[channel]]
         if mesh is not None:

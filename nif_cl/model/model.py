@@ -149,6 +149,7 @@ class Model:
         self._pose = None
         self._vc = None
         self._engine = None
+        self._extra_engines = {}
         self._lock = threading.RLock()
         self.last_query_stats = {}
 
@@ -347,20 +348,30 @@ class Model:
         return self._query(origins, directions, theta, tmin, tmax, chunk, shade=True)
 
     def trace(self, origins, directions, theta, tmin=0.0, tmax=np.inf,
-              chunk=None) -> HitRecord:
+              chunk=None, hit_threshold=None) -> HitRecord:
         """The same as :meth:`intersect` (closest hit; embree/CONVENTIONS call it
-        ``intersect``, the any-hit query is :meth:`occluded`)."""
-        return self._query(origins, directions, theta, tmin, tmax, chunk, shade=True)
+        ``intersect``, the any-hit query is :meth:`occluded`).  ``hit_threshold``: this
+        call's ``p(hit)`` that decides a window (``None``: ``config.hit_threshold``); the
+        render's hole pass (:func:`nif_cl.evaluation.render.render`) uses it."""
+        return self._query(origins, directions, theta, tmin, tmax, chunk, shade=True,
+                           hit_threshold=hit_threshold)
 
     def occluded(self, origins, directions, theta, tmin=0.0, tmax=np.inf,
-                 chunk=None) -> np.ndarray:
+                 chunk=None, hit_threshold=None) -> np.ndarray:
         """``(n,) bool``: whether each ray hits anything in ``(tmin, tmax)`` (the same
         windows and decisions as :meth:`trace`, without shading)."""
-        return self._query(origins, directions, theta, tmin, tmax, chunk, shade=False)["hit"]
+        return self._query(origins, directions, theta, tmin, tmax, chunk, shade=False,
+                           hit_threshold=hit_threshold)["hit"]
 
-    def _query(self, origins, directions, theta, tmin, tmax, chunk, shade):
+    def _query(self, origins, directions, theta, tmin, tmax, chunk, shade, hit_threshold=None):
         if chunk is not None and (not _is_int(chunk) or chunk < 1):
             raise ValueError(f"chunk must be a positive integer or None, got {chunk!r}")
+        if hit_threshold is not None and (
+                isinstance(hit_threshold, (bool, np.bool_)) or
+                not isinstance(hit_threshold, (int, float, np.integer, np.floating)) or
+                not 0.0 < float(hit_threshold) < 1.0):
+            raise ValueError(f"hit_threshold must be None or a number in (0, 1), got "
+                             f"{hit_threshold!r}")
         o, d, t0, t1 = self._rays(origins, directions, tmin, tmax)
         with self._lock:
             self.set_pose(theta)
@@ -368,7 +379,7 @@ class Model:
             o, t0, t1, shift = self._advance_far_origins(o, d, t0, t1)
             if back is not None:
                 shift = back if shift is None else shift + back
-            eng = self.query_engine()
+            eng = self.query_engine(hit_threshold)
             eng.chunk = eng.default_chunk() if chunk is None else int(chunk)
             out = eng.run(o, d, t0, t1, shade=shade)
             self.last_query_stats = dict(eng.last_stats)
@@ -382,19 +393,32 @@ class Model:
                           RuntimeWarning, stacklevel=3)
         return out
 
-    def query_engine(self) -> QueryEngine:
+    #: engines kept for thresholds other than ``config.hit_threshold`` (per-call
+    #: ``hit_threshold``; each is one compiled program), least recently used dropped first
+    MAX_EXTRA_ENGINES = 4
+
+    def query_engine(self, hit_threshold=None) -> QueryEngine:
         """The :class:`~nif_cl.model.query.QueryEngine` of this model's traverser and field (made
-        on first use; made again when either is replaced)."""
+        on first use; made again when either is replaced).  ``hit_threshold`` other than
+        ``None`` / ``config.hit_threshold``: an engine deciding at that threshold, kept among
+        the last :attr:`MAX_EXTRA_ENGINES` such."""
         tr = self.traverser()
-        e = self._engine
         cfg = self.config
+        thr = float(np.float32(cfg.hit_threshold if hit_threshold is None else hit_threshold))
+        main = thr == float(np.float32(cfg.hit_threshold))
+        e = self._engine if main else self._extra_engines.pop(thr, None)
         if e is None or e.traverser is not tr or e.field is not self.field or \
-                e.hit_threshold != float(np.float32(cfg.hit_threshold)) or \
+                e.hit_threshold != thr or \
                 e.parity != cfg.parity_rule or e.albedo_field is not self.albedo_field:
             e = QueryEngine(tr, self.field, self.K, cfg.distance_space, cfg.normal_space,
-                            hit_threshold=cfg.hit_threshold, parity=cfg.parity_rule,
+                            hit_threshold=thr, parity=cfg.parity_rule,
                             albedo_field=self.albedo_field)
+        if main:
             self._engine = e
+        else:
+            self._extra_engines[thr] = e       # re-inserted: the most recently used is last
+            while len(self._extra_engines) > self.MAX_EXTRA_ENGINES:
+                self._extra_engines.pop(next(iter(self._extra_engines)))
         return e
 
     def _padded_box(self):
