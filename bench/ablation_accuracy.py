@@ -57,6 +57,9 @@ Rows (``--rows``):
   the default model's bytes in all).
 * ``Fd4``: the main field's hash grid with 4 features per entry instead of 3 (with
   ``afield+f16``: 1549 KB, under the default's 1645 KB).
+* ``prior``: the distance prior (``FieldConfig.prior_resolution = R``): the rest mesh's
+  clamped signed distance on a dense ``(R+1)^3`` grid, read at each encoded point as one
+  more input column (``nif_cl.nn.prior``).
 * ``occ2``, ``occ1.5``, ...: the occlusion task's priority in the uncertainty weighting
   (``LossConfig.task_priorities[0]``) instead of 1.
 
@@ -100,7 +103,8 @@ EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+grazing+mid+alb3", "cosine+grazing+mid+alb4",
               "cosine+grazing+mid+afield", "cosine+grazing+mid+afield+T15",
               "cosine+grazing+mid+afield+f16", "cosine+grazing+mid+f16",
-              "cosine+grazing+mid+afield+f16+Fd4", "cosine+grazing+mid+afield+f16+occ2")
+              "cosine+grazing+mid+afield+f16+Fd4", "cosine+grazing+mid+afield+f16+occ2",
+              "cosine+grazing+mid+afield+f16+prior")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -151,6 +155,9 @@ def row_configs(name, resolution, steps):
             pr = (float(part[3:]),) + tuple(loss.task_priorities[1:])
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(
                 cfg.field, loss=dataclasses.replace(loss, task_priorities=pr)))
+        elif part == "prior":
+            cfg = dataclasses.replace(cfg, field=dataclasses.replace(
+                cfg.field, prior_resolution=resolution))
         elif part == "T15":
             enc = dataclasses.replace(cfg.field.encoding, log2_hashmap_size=15)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))

@@ -186,16 +186,18 @@ def test_committed_model_file_dicts_come_back_exactly():
     # the paper's loss (priorities 1, no floors)
     assert "task_priorities" not in hdr["field_config"]["loss"]
     later_loss = {"task_priorities": [1.0] * 5, "loss_floors": [0.0] * 5}
+    # FieldConfig.prior_resolution came later as well: the old file loads with no prior
+    assert "prior_resolution" not in hdr["field_config"]
     # EncodingConfig.table_dtype came later as well: the old file loads with float32 tables
     assert "table_dtype" not in hdr["field_config"]["encoding"]
     later_enc = {"table_dtype": "float32"}
     assert ModelConfig.from_dict(hdr["config"]).to_dict() == {
         **hdr["config"], "hit_threshold": 0.5, "parity_rule": False, "albedo_field": None,
-        "field": {**hdr["config"]["field"], "midpoints": False,
+        "field": {**hdr["config"]["field"], "midpoints": False, "prior_resolution": 0,
                   "loss": {**hdr["config"]["field"]["loss"], **later_loss},
                   "encoding": {**hdr["config"]["field"]["encoding"], **later_enc}}}
     assert FieldConfig.from_dict(hdr["field_config"]).to_dict() == {
-        **hdr["field_config"], "midpoints": False,
+        **hdr["field_config"], "midpoints": False, "prior_resolution": 0,
         "loss": {**hdr["field_config"]["loss"], **later_loss},
         "encoding": {**hdr["field_config"]["encoding"], **later_enc}}
     tc = hdr["training"]["train_config"]

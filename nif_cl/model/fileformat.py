@@ -204,6 +204,7 @@ def decode(data: bytes, name="model") -> ModelFile:
     from types import SimpleNamespace
 
     from ..nn.encoding import Encoding
+    from ..nn.prior import DistancePrior
     from ..nn.loss import Loss
     from ..nn.network import Network
     from ..reference import mlp as ref_mlp
@@ -236,6 +237,8 @@ def decode(data: bytes, name="model") -> ModelFile:
         lay.add_component("encoding", enc)
         lay.add_component("mlp", mlp)
         lay.add_component("loss", Loss(fc.loss))
+        if fc.prior_resolution:
+            lay.add("prior", (fc.prior_resolution + 1) ** 3, DistancePrior.param_group)
         return lay
 
     try:

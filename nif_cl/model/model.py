@@ -59,6 +59,7 @@ from .fileformat import FORMAT_VERSION, MAGIC, ModelFileError
 from .query import QueryEngine
 from ..rt.traverse import Traverser
 from ..geometry.voxelize import voxelize
+from ..geometry.distance_prior import prior_values
 
 __all__ = ["PRESETS", "ModelConfig", "preset", "Model", "ModelFileError", "FORMAT_VERSION",
            "MAGIC", "PoseOutsideBoxError", "UnrepresentablePoseError"]
@@ -139,6 +140,10 @@ class Model:
             raise ValueError("the mesh occupies no voxel")
         self.field_config = self.config.resolved_field(self.n_materials)
         self.field = NeuralField(self.field_config, self.queue, seed=self.seed)
+        if self.field_config.prior_resolution and self.mesh is not None:
+            # the distance prior (FieldConfig.prior_resolution): the rest mesh's clamped
+            # signed distance; a model read from a file gets it with the parameters
+            self.field.set_prior(prior_values(self.mesh, self.field_config.prior_resolution))
         #: the separate albedo field (ModelConfig.albedo_field), or None
         self.albedo_field_config = self.config.resolved_albedo_field()
         self.albedo_field = (None if self.albedo_field_config is None else

@@ -75,6 +75,7 @@ import numpy as np
 
 from .. import runtime
 from ..config import Config
+from .prior import DistancePrior
 from .encoding import Encoding, EncodingConfig
 from .loss import LOSS_OUT_SIZE, TASKS, Loss, LossConfig, LossTerms, check_targets, output_columns
 from .network import Network, NetworkConfig
@@ -113,6 +114,12 @@ class FieldConfig(Config):
                   their ``n_points`` points; the field computes the midpoints on the device
                   (``cl/encoding.cl: window_midpoints``) in training and inference alike.
                   ``n_in`` grows by ``n_points/2 · F_enc``.
+    prior_resolution: 0 (default: none) or ``Rp`` in ``[1, 512]``: a distance prior
+                  (:mod:`nif_cl.nn.prior`), a dense ``(Rp+1)^3`` grid of values stored as
+                  parameter block ``"prior"`` (never trained), sampled trilinearly at each
+                  encoded point into one more input column per point, after the flags:
+                  ``n_in`` grows by ``n_encoded_points``.  The model fills it with the rest
+                  mesh's clamped signed distance (:func:`NeuralField.set_prior`).
 
     Dicts and JSON: :class:`nif_cl.config.Config`, tagged ``"otype": "NeuralField"``; the
     four component configs nest as their own dicts (``network`` may be None).
@@ -130,6 +137,7 @@ class FieldConfig(Config):
     hidden_layers: int = 3
     n_materials: int = 1
     midpoints: bool = False
+    prior_resolution: int = 0
 
     def __post_init__(self):
         for name, typ in (("encoding", EncodingConfig), ("loss", LossConfig),
@@ -154,6 +162,13 @@ class FieldConfig(Config):
             raise ValueError(f"FieldConfig.midpoints must be True or False, got "
                              f"{self.midpoints!r}")
         object.__setattr__(self, "midpoints", bool(self.midpoints))
+        from .prior import MAX_PRIOR_RESOLUTION
+
+        v = self.prior_resolution
+        if not _is_int(v) or not (int(v) == 0 or 1 <= int(v) <= MAX_PRIOR_RESOLUTION):
+            raise ValueError(f"FieldConfig.prior_resolution must be 0 (no prior) or an integer "
+                             f"in [1, {MAX_PRIOR_RESOLUTION}], got {v!r}")
+        object.__setattr__(self, "prior_resolution", int(v))
         if self.midpoints and self.n_points % 2:
             raise ValueError(f"FieldConfig.midpoints needs an even n_points (pairs of segment "
                              f"ends), got n_points = {self.n_points}")
@@ -191,8 +206,13 @@ class FieldConfig(Config):
         return self.encoding.n_output_dims(self.n_encoded_points)
 
     @property
+    def n_prior(self) -> int:
+        """Prior input columns: one per encoded point with ``prior_resolution``, else 0."""
+        return self.n_encoded_points if self.prior_resolution else 0
+
+    @property
     def n_in(self) -> int:
-        return self.n_encoded + self.n_flags
+        return self.n_encoded + self.n_flags + self.n_prior
 
     def resolved_network(self) -> NetworkConfig:
         """The network actually built (``n_in = n_points·F_enc + n_flags``)."""
@@ -257,8 +277,15 @@ class NeuralField:
         lay.add_component("encoding", self.encoding)
         lay.add_component("mlp", self.network)
         lay.add_component("loss", self.loss)
-        self.layout = lay
         comps = {"encoding": self.encoding, "mlp": self.network, "loss": self.loss}
+        # the distance prior comes last and draws nothing: the other blocks' offsets and
+        # initial values are those of the field without it
+        self.prior = None
+        if config.prior_resolution:
+            self.prior = DistancePrior(config.prior_resolution, self.queue)
+            lay.add_component("prior", self.prior)
+            comps["prior"] = self.prior
+        self.layout = lay
         self.store = allocate_parameters(lay, comps, np.random.default_rng(self.seed), self.queue)
         self.optimizer = Adam(config.optimizer, self.store)
         self._off_enc = lay["encoding"].offset
@@ -301,10 +328,14 @@ class NeuralField:
         return int(sum(self.nbytes_breakdown().values()))
 
     def nbytes_breakdown(self) -> dict:
-        """``{"hash_grid", "mlp", "loss"}`` bytes; they sum to :attr:`nbytes`."""
-        return {"hash_grid": self.config.encoding.table_nbytes,
-                "mlp": 4 * self.layout["mlp"].size,
-                "loss": 4 * self.layout["loss"].size}
+        """``{"hash_grid", "mlp", "loss"}`` (and ``"prior"``) bytes; they sum to
+        :attr:`nbytes`."""
+        b = {"hash_grid": self.config.encoding.table_nbytes,
+             "mlp": 4 * self.layout["mlp"].size,
+             "loss": 4 * self.layout["loss"].size}
+        if self.prior is not None:
+            b["prior"] = 4 * self.layout["prior"].size
+        return b
 
     @property
     def table_dtype(self) -> str:
@@ -549,9 +580,30 @@ class NeuralField:
         pe, ve = self._encoded_points(points, valid)
         tab, off = (self.store.params, self._off_enc) if train else self._query_tables()
         self.encoding.forward(tab, off, pe, inputs, 0, ve)
-        if self.config.n_flags:
-            self.encoding.write_flags(flags, inputs, self.config.n_encoded)
+        c = self.config
+        if c.n_flags:
+            self.encoding.write_flags(flags, inputs, c.n_encoded)
+        if self.prior is not None:
+            self.prior.forward(self.store.params, self.layout["prior"].offset, pe, ve, inputs,
+                               c.n_encoded + c.n_flags)
         return pe, ve
+
+    def set_prior(self, values) -> None:
+        """Write the distance prior's ``(Rp+1)^3`` values (an array of that many finite
+        numbers, or of shape ``(Rp+1, Rp+1, Rp+1)`` indexed ``[x, y, z]``)."""
+        if self.prior is None:
+            raise ValueError("this field has no distance prior (FieldConfig.prior_resolution "
+                             "is 0)")
+        a = np.asarray(values, dtype=np.float64)
+        s = self.config.prior_resolution + 1
+        if a.shape == (s, s, s):
+            a = a.transpose(2, 1, 0)            # [x, y, z] -> ix fastest
+        elif a.shape != (s ** 3,):
+            raise ValueError(f"prior values must be ({s}, {s}, {s}) or ({s ** 3},), got "
+                             f"{a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError("prior values must be finite")
+        self.store.set("prior", np.ascontiguousarray(a.ravel(), dtype=np.float32))
 
     # -------------------------------------------------------------- inference
     def enqueue_infer(self, points, valid=None, flags=None):

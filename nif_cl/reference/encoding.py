@@ -106,6 +106,27 @@ def window_midpoints(points, valid=None):
     return out, np.concatenate([v, v[:, 0::2] & v[:, 1::2]], axis=1)
 
 
+def prior_sample(grid, points, resolution: int, valid=None) -> np.ndarray:
+    """Twin of ``cl/prior.cl: prior_sample``: the dense grid ``grid ((Rp+1)^3,)`` (entry
+    ``ix + (Rp+1)·(iy + (Rp+1)·iz)``) trilinearly at ``points (N, P, 3)`` → ``(N, P)``
+    float64; NaN coordinates count as 0 (the kernel's clamp), invalid points give 0.  The
+    cell choice is the hash grid's float32 one (:func:`cell`), weights and sum in float64."""
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim != 3 or pts.shape[2] != 3:
+        raise ValueError(f"points must be (N, P, 3), got {pts.shape}")
+    n, p, _ = pts.shape
+    g = np.asarray(grid, dtype=np.float64).ravel()
+    R = int(resolution)
+    if g.size != (R + 1) ** 3:
+        raise ValueError(f"grid must hold (R+1)^3 = {(R + 1) ** 3} values, got {g.size}")
+    x = np.where(np.isnan(pts), np.float32(0), pts).reshape(-1, 3)
+    idx, w = corners(x, R, True, 0)
+    out = (w * g[idx]).sum(axis=1).reshape(n, p)
+    if valid is not None:
+        out = np.where(np.asarray(valid).astype(bool), out, 0.0)
+    return out
+
+
 def _points_and_mask(points, valid):
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 3 or pts.shape[2] != 3:
