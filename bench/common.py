@@ -96,14 +96,16 @@ def dataset_config(rays_per_chunk=32768, poses_per_chunk=16, refresh_every=40):
 
 def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8192, seed=0,
                  queue=None, dataset=None, learning_rate=None, config=None, midpoints=False,
-                 albedo_priority=None, albedo_floor=None, albedo_field=None, **train_kw):
+                 albedo_priority=None, albedo_floor=None, albedo_field=None, prior=False,
+                 **train_kw):
     """Build and train one model; returns ``(model, report, summary)``.
 
     ``config`` (a ModelConfig) overrides :func:`paper_config`; ``midpoints`` sets
     ``FieldConfig.midpoints``; ``albedo_priority`` / ``albedo_floor`` the albedo's
     ``LossConfig.task_priorities`` / ``loss_floors`` entries (preset version 3; not read by
     the baselines' fixed weighting); ``albedo_field`` a FieldConfig for
-    ``ModelConfig.albedo_field`` (preset version 4's separate albedo field); ``train_kw`` go to
+    ``ModelConfig.albedo_field`` (preset version 4's separate albedo field); ``prior`` the
+    distance prior at the voxel resolution (``FieldConfig.prior_resolution``); ``train_kw`` go to
     :class:`~nif_cl.training.trainer.TrainConfig` (e.g. ``max_recoveries``)."""
     import dataclasses
 
@@ -118,6 +120,9 @@ def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8
             albedo_priority, floor=albedo_floor))
     if albedo_field is not None:
         cfg = dataclasses.replace(cfg, albedo_field=albedo_field)
+    if prior:
+        cfg = dataclasses.replace(cfg, field=dataclasses.replace(
+            cfg.field, prior_resolution=int(cfg.resolution)))
     t0 = time.perf_counter()
     model = Model(mesh, family, cfg, queue=queue, seed=int(seed))
     t_build = time.perf_counter() - t0
