@@ -61,7 +61,8 @@ Rows (``--rows``):
   clamped signed distance on a dense ``(R+1)^3`` grid, read at each encoded point as one
   more input column (``nif_cl.nn.prior``).
 * ``occ2``, ``occ1.5``, ...: the occlusion task's priority in the uncertainty weighting
-  (``LossConfig.task_priorities[0]``) instead of 1.
+  (``LossConfig.task_priorities[0]``) instead of 1; ``nrm2``, ...: the normal task's
+  (``task_priorities[2]``).
 
 ``--thresholds 0.5,0.4,...``: each trained model is also measured with those hit-decision
 thresholds (``ModelConfig.hit_threshold``; the references are computed once), reported as
@@ -104,7 +105,7 @@ EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+grazing+mid+afield", "cosine+grazing+mid+afield+T15",
               "cosine+grazing+mid+afield+f16", "cosine+grazing+mid+f16",
               "cosine+grazing+mid+afield+f16+Fd4", "cosine+grazing+mid+afield+f16+occ2",
-              "cosine+grazing+mid+afield+f16+prior")
+              "cosine+grazing+mid+afield+f16+prior", "cosine+grazing+mid+afield+f16+prior+nrm2")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 
@@ -150,11 +151,12 @@ def row_configs(name, resolution, steps):
         elif part == "Fd4":
             enc = dataclasses.replace(cfg.field.encoding, n_features_per_level=4)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
-        elif part.startswith("occ") and part[3:].replace(".", "", 1).isdigit():
+        elif part[:3] in ("occ", "nrm") and part[3:].replace(".", "", 1).isdigit():
             loss = cfg.field.loss
-            pr = (float(part[3:]),) + tuple(loss.task_priorities[1:])
+            pr = list(loss.task_priorities)
+            pr[0 if part.startswith("occ") else 2] = float(part[3:])
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(
-                cfg.field, loss=dataclasses.replace(loss, task_priorities=pr)))
+                cfg.field, loss=dataclasses.replace(loss, task_priorities=tuple(pr))))
         elif part == "prior":
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(
                 cfg.field, prior_resolution=resolution))

@@ -163,6 +163,10 @@ def test_hole_pass_fills_isolated_misses_only():
     # silhouette misses are never retried: every retried pixel is a sphere pixel here
     retried = np.array(sorted(set().union(*passes)))
     assert full.hit.ravel()[retried].all()
+    # a hit_threshold among the keywords is the first pass's; the hole pass uses its own
+    m = ThresholdSphere(cam, p)
+    render.render(m, cam, np.array([1.0]), hole_threshold=0.05, hit_threshold=0.3)
+    assert [thr for _, thr in m.calls][:2] == [0.3, 0.05]
     for bad in (0.0, 1.0, "x", True, -1):
         with pytest.raises(ValueError, match="hole_threshold"):
             render.render(m, cam, np.array([1.0]), hole_threshold=bad)

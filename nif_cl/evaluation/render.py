@@ -127,7 +127,8 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
     pixel retried once.  ``"auto"`` (default): :data:`DEFAULT_HOLE_THRESHOLD` for a
     :class:`nif_cl.model.Model`, none for other models (an exact tracer has no threshold);
     ``None``: no hole pass, every pixel exactly ``model.trace`` of its ray; a number in
-    ``(0, 1)``: that threshold (``model.trace`` must take ``hit_threshold=``).
+    ``(0, 1)``: that threshold (``model.trace`` must take ``hit_threshold=``; a
+    ``hit_threshold`` in ``kw`` is the first pass's).
     ``Image.filled`` marks the pixels the pass turned into hits."""
     if isinstance(tile_pixels, bool) or not isinstance(tile_pixels, (int, np.integer)) or \
             tile_pixels < 1:
@@ -168,7 +169,7 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
             r1 = min(h, r0 + rows)
             o, d = camera.rays(rows=(r0, r1))
             k = (ys[sel] - r0) * w + xs[sel]
-            q = model.trace(o[k], d[k], theta, hit_threshold=float(hole_threshold), **kw)
+            q = model.trace(o[k], d[k], theta, **{**kw, "hit_threshold": float(hole_threshold)})
             img.filled[ys[sel], xs[sel]] = _store(img, ys[sel], xs[sel], q)
     return img
 
