@@ -5,10 +5,11 @@
 
 The bundled ``default`` scene (a column with rings and a sphere, four materials) under the
 ``twist`` family: trains the ``proposed`` preset (pose distribution, log distance,
-uncertainty weighting, PE∘hash-grid encoding; the full run is preset version 5: it also
+uncertainty weighting, PE∘hash-grid encoding; the full run is preset version 6: it also
 encodes each segment's midpoint, uses the run-parity hit rule, learns the albedo in a
-separate small field and stores both fields' hash tables as float16, and it decays the
-learning rate by a cosine), then
+separate small field, stores both fields' hash tables as float16, reads the rest mesh's
+signed distance from a coarse grid as one more input (the distance prior) and weighs the
+normal task twice, and it decays the learning rate by a cosine), then
 
 * renders one held-out pose with the model beside the exact deformed mesh, with error
   maps (EXR + PNG files of both, and one overview PNG: rows normal / albedo / depth /
@@ -46,11 +47,12 @@ def parse_args(argv=None):
     p.add_argument("--eval-poses", type=int, default=None, help="held-out poses (quick: 2)")
     p.add_argument("--eval-rays", type=int, default=None, help="rays per pose (quick: 1000)")
     p.add_argument("--size", type=int, default=None, help="image width=height (quick: 48)")
-    p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4, 5),
-                   help="the proposed preset's version (default 5, quick: 1); 3: version 2 "
+    p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4, 5, 6),
+                   help="the proposed preset's version (default 6, quick: 1); 3: version 2 "
                         "with the albedo task's priority raised; 4: version 2 with a separate "
                         "albedo field (1.49x the bytes); 5: version 4 with float16 hash "
-                        "tables (0.78x the default model's bytes)")
+                        "tables (0.78x the default model's bytes); 6: version 5 with the "
+                        "distance prior and the normal task's priority 2")
     return p.parse_args(argv)
 
 
@@ -114,15 +116,18 @@ def main(argv=None) -> int:
     deformation = make_deformation(args.deformation)
     mesh = data.load(args.scene)
     t0 = time.perf_counter()
-    # full run: preset version 5 encodes each segment's midpoint too (FieldConfig.midpoints,
+    # full run: preset version 6 encodes each segment's midpoint too (FieldConfig.midpoints,
     # the best input of bench/ablation_accuracy.py: normal error 5.3 -> 4.4 deg, distance
     # 0.13 -> 0.10 voxel, false misses 0.71 -> 0.57 % against the exact mesh), decides runs
     # between exterior and interior cells by parity (ModelConfig.parity_rule), learns the
     # albedo in a separate field (ModelConfig.albedo_field: albedo PSNR 14 -> 25 dB, the
     # checkers learned, the geometry unchanged) and queries float16 hash tables
-    # (EncodingConfig.table_dtype: 2455 -> 1276 KB, the same metrics to 3 digits)
+    # (EncodingConfig.table_dtype: 2455 -> 1276 KB, the same metrics to 3 digits); version 6
+    # adds the distance prior (FieldConfig.prior_resolution: the rest mesh's signed distance
+    # on a 33^3 grid as an input, +144 KB) and weighs the normal task twice: on the paper's
+    # three meshes normal error 5.1-6.1 -> 3.6-5.0 deg, distance 0.11-0.15 -> 0.08-0.15 voxel
     version = args.preset_version if args.preset_version is not None else \
-        (1 if args.quick else 5)
+        (1 if args.quick else 6)
     mcfg = preset("proposed", version=version, resolution=R)
     model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0

@@ -33,7 +33,7 @@ import numpy as np
 
 #: ``train --preset-version`` choices: nif_cl.model.config.PRESET_VERSIONS (spelled out so
 #: that building the parser imports no OpenCL; tests/test_cli.py checks they agree)
-CLI_PRESET_VERSIONS = (1, 2, 3, 4, 5)
+CLI_PRESET_VERSIONS = (1, 2, 3, 4, 5, 6)
 
 # CLI deformation names -> nif_cl.geometry.deform.FAMILIES keys (the family names are accepted too)
 DEFORMATION_ALIASES = {
@@ -587,7 +587,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "costing the geometry; a larger model, ~0.93x the query speed); 5: "
                         "version 4 with float16 hash tables (the same training; the tables "
                         "queried as float16: half their bytes, smaller than version 2's "
-                        "model)")
+                        "model); 6: version 5 with the distance prior (the rest mesh's "
+                        "signed distance on a coarse grid as an input) and the normal task "
+                        "weighed twice (more accurate normals and distances on real meshes)")
     t.add_argument("--steps", type=_positive_int, default=2000)
     t.add_argument("--resolution", "-R", type=_positive_int, default=32)
     t.add_argument("--seed", type=_nonneg_int, default=0)

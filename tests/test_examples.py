@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,17 +38,18 @@ def test_example_runs_quick(script, tmp_path):
         f"{script.name} did not write {out}; stdout:\n{proc.stdout[-2000:]}")
 
 
-def test_quickstart_preset_version_5(tmp_path):
-    """The quickstart's quick run with ``--preset-version 5`` (the full run's default: the
-    separate albedo field and float16 hash tables) trains, renders, evaluates and saves a
-    model whose file brings both fields back with half tables."""
+def test_quickstart_preset_version_6(tmp_path):
+    """The quickstart's quick run with ``--preset-version 6`` (the full run's default: the
+    separate albedo field, float16 hash tables, the distance prior) trains, renders,
+    evaluates and saves a model whose file brings both fields back with half tables and the
+    prior grid as it was built."""
     out = tmp_path / "qs"
     env = dict(os.environ)
     rest = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + rest)
     env["MPLBACKEND"] = "Agg"
     proc = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), "--quick",
-                           "--preset-version", "5", "--out", str(out)], cwd=tmp_path, env=env,
+                           "--preset-version", "6", "--out", str(out)], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=TIMEOUT_S)
     assert proc.returncode == 0, f"stdout:\n{proc.stdout[-2000:]}\nstderr:\n{proc.stderr[-3000:]}"
     from nif_cl.model.model import Model
@@ -55,6 +57,14 @@ def test_quickstart_preset_version_5(tmp_path):
     m = Model.load(out / "model.nif")
     assert m.albedo_field is not None and m.config.field.midpoints
     assert m.field.table_dtype == "float16" and m.albedo_field.table_dtype == "float16"
+    from nif_cl import data
+    from nif_cl.geometry.distance_prior import prior_values
+
+    R = m.resolution
+    assert m.field_config.prior_resolution == R
+    m.attach_mesh(data.load("default"))
+    want = prior_values(m.mesh, R).transpose(2, 1, 0).ravel().astype(np.float32)
+    assert np.array_equal(m.field.get_block("prior"), want)
     assert (out / "metrics.json").is_file()
 
 

@@ -16,7 +16,7 @@ from nif_cl.training.dataset import DatasetConfig, linearized_first_hit, sample_
 from nif_cl.geometry.grid import InvertedVoxelsError
 from nif_cl.rt.ground_truth import GroundTruth
 from nif_cl.model.config import (ALBEDO_FIELD_LOSS, ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,
-                                 DEFAULT_ALBEDO_FIELD, half_tables)
+                                 DEFAULT_ALBEDO_FIELD, NORMAL_PRIORITY_V6, half_tables)
 from nif_cl.model.model import (FORMAT_VERSION, PRESETS, Model, ModelConfig, ModelFileError,
                           preset)
 from nif_cl.rt.trace import TriangleTracer
@@ -294,9 +294,22 @@ def test_presets_and_config_round_trip():
             assert half_tables(v4) == v5 and ModelConfig.from_json(v5.to_json()) == v5
         else:
             assert v5 == v4 == preset(name, 2)
+    # version 6: version 5 with the distance prior at the resolution (baselines: 2)
+    for name in PRESETS:
+        v5, v6 = preset(name, 5, resolution=24), preset(name, 6, resolution=24)
+        if name == "proposed":
+            assert v6.field.prior_resolution == 24 and v5.field.prior_resolution == 0
+            assert v6.field.loss.task_priorities == (1.0, 1.0, NORMAL_PRIORITY_V6, 1.0, 1.0)
+            assert dataclasses.replace(v6, field=dataclasses.replace(
+                v6.field, prior_resolution=0, loss=v5.field.loss)) == v5
+            assert v6.albedo_field.prior_resolution == 0
+            assert ModelConfig.from_json(v6.to_json()) == v6
+            assert preset(name, 6).field.prior_resolution == 32      # the default R
+        else:
+            assert v6 == v5 == preset(name, 2, resolution=24)
     with pytest.raises(ValueError, match="albedo_field must be a FieldConfig"):
         preset("proposed", albedo_field={"width": 32})
-    for bad in (0, 6, True, "2"):
+    for bad in (0, 7, True, "2"):
         with pytest.raises(ValueError, match="unknown preset version"):
             preset("proposed", version=bad)
     with pytest.raises(ValueError, match="unknown preset"):

@@ -170,6 +170,19 @@ def test_prior_values_of_a_sphere():
         prior_values(m, 4, clamp=0.0)
 
 
+def test_preset_version_6_bytes():
+    """Version 6's model has the bytes config_nbytes says (the float32 prior grid counted),
+    and autosize refuses to search it (its albedo field is not searched)."""
+    from nif_cl.training import autosize as A
+
+    cfg = preset("proposed", 6, resolution=16)
+    m = Model(data.load("default"), deform.Twist(), cfg, seed=0)
+    assert m.field_config.prior_resolution == 16
+    assert A.config_nbytes(cfg, m.n_materials) == m.nbytes
+    with pytest.raises(ValueError, match="prior_resolution"):
+        A.knobs_to_config(A.DEFAULT_START, None, preset_version=6)
+
+
 def test_model_with_prior_round_trip(tmp_path):
     """A model with the prior fills it from its rest mesh, counts its bytes, trains without
     changing it, and its file restores it (a loaded model, which has no mesh, answers

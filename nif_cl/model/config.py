@@ -25,7 +25,7 @@ import numpy as np
 from ..config import Config
 from ..nn.encoding import EncodingConfig
 from ..nn.field import FieldConfig
-from ..nn.loss import LossConfig
+from ..nn.loss import TASKS, LossConfig
 from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
@@ -199,9 +199,15 @@ class ModelConfig(Config):
 #: network, so for them version 4 is version 2); 5 version 4 with float16 hash tables in
 #: both of ``proposed``'s fields (``EncodingConfig.table_dtype``: trained in float32 exactly
 #: as version 4, queried with the tables rounded to float16, half the table bytes; the
-#: baselines stay version 2)
-PRESET_VERSIONS = (1, 2, 3, 4, 5)
+#: baselines stay version 2); 6 version 5 with the distance prior in ``proposed``'s main
+#: field (``FieldConfig.prior_resolution`` = the voxel resolution: the rest mesh's clamped
+#: signed distance as one more input per encoded point) and the normal task's priority
+#: :data:`NORMAL_PRIORITY_V6`; the baselines stay version 2
+PRESET_VERSIONS = (1, 2, 3, 4, 5, 6)
 
+#: the normal task's priority of preset version 6 (``LossConfig.task_priorities``;
+#: bench/table_deformed.py recipe v9 against v8, which is version 6 without it)
+NORMAL_PRIORITY_V6 = 2.0
 #: the albedo priority of preset version 3 (bench/ablation_accuracy.py rows ``alb2``..``alb4``)
 ALBEDO_PRIORITY_V3 = 4.0
 #: the albedo loss floor of preset version 3 (``LossConfig.loss_floors``: an L1 of 0.01, ~40
@@ -246,7 +252,11 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     texture is learned without taking the geometry's capacity; README "Accuracy work"); 5
     version 4 with float16 tables in both fields for ``proposed`` (:func:`half_tables`:
     training is version 4's bit for bit, the queries read the tables rounded to float16, so
-    the model takes the bytes of version 2's or less; README "Accuracy work")."""
+    the model takes the bytes of version 2's or less; README "Accuracy work"); 6 version 5
+    with the distance prior for ``proposed`` (``FieldConfig.prior_resolution`` = the
+    resolution) and the normal task's priority :data:`NORMAL_PRIORITY_V6`: on the paper's
+    three cases the normal error drops 5.1-6.1 deg -> 3.6-5.0 deg and the distance error
+    0.11-0.15 -> 0.08-0.15 voxel; README "Accuracy work")."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     _check_version(version)
@@ -274,6 +284,13 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
         base = dataclasses.replace(base, albedo_field=DEFAULT_ALBEDO_FIELD)
     if version >= 5 and name == "proposed":
         base = half_tables(base)
+    if version >= 6 and name == "proposed" and "field" not in overrides:
+        R = int(overrides.get("resolution", base.resolution))
+        f = dataclasses.replace(base.field, prior_resolution=R)
+        pr = list(f.loss.task_priorities)
+        pr[TASKS.index("normal")] = NORMAL_PRIORITY_V6
+        base = dataclasses.replace(base, field=dataclasses.replace(
+            f, loss=dataclasses.replace(f.loss, task_priorities=tuple(pr))))
     return dataclasses.replace(base, **overrides)
 
 

@@ -280,12 +280,13 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1,
     from ..nn.field import FieldConfig
     from ..model.config import half_tables, preset, versioned_field
 
-    if preset_version in (4, 5):
+    if preset_version in (4, 5, 6):
         raise ValueError(f"autosize searches the geometry field; preset version "
                          f"{preset_version}'s separate albedo field is not searched: use "
                          "preset version 2 (version 4's main field is version 2's) and set "
                          "ModelConfig.albedo_field on the pick (version 5: also "
-                         "table_dtype='float16')")
+                         "table_dtype='float16'; version 6: also "
+                         "FieldConfig.prior_resolution)")
 
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
@@ -307,12 +308,14 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1,
 
 def config_nbytes(config, n_materials=1) -> int:
     """:attr:`Model.nbytes` of a model of ``config`` without building it: float32 hash
-    tables + MLP + the 5 loss ``s_i``, plus the occupancy bits."""
+    tables + MLP + the 5 loss ``s_i`` (+ a distance prior's grid), plus the occupancy bits."""
     from ..reference import mlp as _ref_mlp
 
     f = config.resolved_field(n_materials)
     def field_bytes(fc):   # tables as stored (EncodingConfig.table_nbytes) + float32 MLP + s_i
-        return fc.encoding.table_nbytes + 4 * (_ref_mlp.layout(fc.resolved_network()).n_params + 5)
+        prior = (fc.prior_resolution + 1) ** 3 if fc.prior_resolution else 0   # float32 grid
+        return fc.encoding.table_nbytes + 4 * (_ref_mlp.layout(fc.resolved_network()).n_params +
+                                               5 + prior)
 
     n = field_bytes(f)
     a = config.resolved_albedo_field()
