@@ -78,7 +78,8 @@ from nif_cl.evaluation import metrics  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
 from nif_cl.geometry.mesh import load_mesh  # noqa: E402
-from nif_cl.model.config import ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3  # noqa: E402
+from nif_cl.model.config import (ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,  # noqa: E402
+                                 DEFAULT_ALBEDO_FIELD, NORMAL_PRIORITY_V6)
 from nif_cl.model.model import PRESETS  # noqa: E402
 from nif_cl.rt.traverse import Traverser, corner_dets  # noqa: E402
 from nif_cl.geometry.voxelize import voxelize, winding_number  # noqa: E402
@@ -120,6 +121,10 @@ def parse_args(argv=None):
                    help="with --midpoints: the hard section's proposed models are preset "
                         "version 3 (the albedo task's priority and floor; the baselines' "
                         "fixed weights do not read them, so their models stay version 2's)")
+    p.add_argument("--version6", action="store_true",
+                   help="with --midpoints: the hard section's proposed models are preset "
+                        "version 6 (a separate albedo field, float16 tables, the distance "
+                        "prior, the normal task's priority 2); the baselines stay version 2's")
     p.add_argument("--out", default=None)
     for k, v in FULL.items():
         p.add_argument("--" + k.replace("_", "-"), type=type(v), default=None)
@@ -132,6 +137,9 @@ def parse_args(argv=None):
     if a.version3 and not a.midpoints:
         p.error("--version3 needs --midpoints (version 3 is version 2 + the albedo priority)")
     cfg["version3"] = bool(a.version3)
+    if a.version6 and (not a.midpoints or a.version3):
+        p.error("--version6 needs --midpoints and not --version3")
+    cfg["version6"] = bool(a.version6)
     cfg["sections"] = [s for s in a.sections.split(",") if s]
     bad = sorted(set(cfg["sections"]) - set(SECTIONS) - set(EXTRA_SECTIONS))
     if bad:
@@ -463,6 +471,8 @@ def section_hard(cfg, q):
 
     if cfg.get("version3"):
         out["settings"]["version3"] = True
+    if cfg.get("version6"):
+        out["settings"]["version6"] = True
 
     def v2(model):
         """--midpoints: preset version 2, so the parity rule too (query time, K = 1)."""
@@ -472,6 +482,10 @@ def section_hard(cfg, q):
         """--version3: the proposed model's albedo priority and floor (preset version 3)."""
         if cfg.get("version3") and pname == "proposed":
             return dict(albedo_priority=ALBEDO_PRIORITY_V3, albedo_floor=ALBEDO_FLOOR_V3)
+        if cfg.get("version6") and pname == "proposed":
+            # preset version 6 (bench/table_deformed.py recipe v9)
+            return dict(albedo_field=DEFAULT_ALBEDO_FIELD, table_dtype="float16", prior=True,
+                        normal_priority=NORMAL_PRIORITY_V6)
         return {}
 
     def record(name, pname, rows, extra=None):
