@@ -51,6 +51,7 @@ from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_head
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.model.model import PRESETS  # noqa: E402
+from nif_cl.model.config import DEFAULT_ALBEDO_FIELD, NORMAL_PRIORITY_V6  # noqa: E402
 from nif_cl.evaluation.render import render, render_reference  # noqa: E402
 
 FULL = dict(resolution=32, steps=1000, batch=8192, rays=16384, size=160,
@@ -72,11 +73,14 @@ def parse_args(argv=None):
     p.add_argument("--size", type=int, default=None, help="comparison image width=height")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-cache", action="store_true", help="retrain even if cached")
-    p.add_argument("--recipe", choices=("v1", "v3"), default="v1",
+    p.add_argument("--recipe", choices=("v1", "v3", "v9"), default="v1",
                    help="v1 (default): the presets as always; v3: preset version 2 (segment "
                         "midpoints + the run-parity rule), the models of table_deformed "
                         "--recipe v3 (bench/results/table_static_v3.json, images in "
-                        "triptychs_v3/)")
+                        "triptychs_v3/); v9: table_deformed's v9 (preset version 6 for "
+                        "proposed, version 2 for the baselines, cosine decay and 35 %% "
+                        "secondary rays; use --steps 2000): "
+                        "bench/results/table_static_v9.json, images in triptychs_v9/")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     cfg = dict(QUICK if a.quick else FULL)
@@ -90,7 +94,9 @@ def parse_args(argv=None):
         p.error(f"unknown preset(s) {bad}; presets: {', '.join(PRESETS)}")
     cfg.update(family=a.family, seed=a.seed, cache=not a.no_cache, quick=a.quick,
                recipe=a.recipe)
-    default_out = RESULTS / ("tmp/table_static_quick.json" if a.quick else "table_static.json")
+    default_out = RESULTS / ("tmp/table_static_quick.json" if a.quick else
+                             "table_static.json" if a.recipe in ("v1", "v3") else
+                             f"table_static_{a.recipe}.json")
     cfg["out"] = Path(a.out) if a.out else default_out
     return cfg
 
@@ -115,8 +121,15 @@ def main(argv=None) -> int:
     static = np.asarray(static, np.float64)[None, :]
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    if cfg["recipe"] == "v3":
+    if cfg["recipe"] in ("v3", "v9"):
         settings["midpoints"] = True
+    if cfg["recipe"] == "v9":       # exactly table_deformed.py's v9 settings (shared cache)
+        from nif_cl.training.dataset import DatasetConfig
+        from common import dataset_config
+
+        settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
+            **dataset_config().to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
+            "interior_fraction": 0.2}))
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
                                 f"triptychs_{cfg['recipe']}")
     rows, entries = [], []
@@ -125,9 +138,13 @@ def main(argv=None) -> int:
         cols, labels, cam, ref_img = [], [], None, None
         for pname in cfg["presets"]:
             t0 = time.perf_counter()
+            extra = {}
+            if cfg["recipe"] == "v9" and pname == "proposed":
+                extra = dict(albedo_field=DEFAULT_ALBEDO_FIELD, table_dtype="float16",
+                             prior=True, normal_priority=NORMAL_PRIORITY_V6)
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
-                                        use_cache=cfg["cache"], **settings)
-            if cfg["recipe"] == "v3":
+                                        use_cache=cfg["cache"], **settings, **extra)
+            if cfg["recipe"] in ("v3", "v9"):
                 with_parity_rule(model)
             res = ev.evaluate(model, poses=static, n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]), per_pose=False)
