@@ -179,8 +179,9 @@ def main(argv=None) -> int:
           f"{settings['batch']}; {cfg['rays']} rays; vs exact mesh; {head['device']})")
     print(table)
     png = chart(rows, cfg["scenes"], cfg["presets"], cfg["out"].with_suffix(".png"))
+    js = {k: (v.to_dict() if hasattr(v, "to_dict") else v) for k, v in settings.items()}
     result = {"benchmark": "table_static", **head, "settings": {
-                  **settings, "family": fam_name, "static_pose": static[0].tolist(),
+                  **js, "recipe": cfg["recipe"], "family": fam_name, "static_pose": static[0].tolist(),
                   "rays": int(cfg["rays"]), "scenes": cfg["scenes"], "presets": cfg["presets"],
                   "ray_mix": list(ev.DEFAULT_RAY_MIX),
                   "paper_config": {"R": R, "L": 2, "N0": 64, "Fdim": 3,
