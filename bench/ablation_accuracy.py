@@ -105,7 +105,8 @@ EXTRA_ROWS = ("cosine+grazing", "L4T15", "cosine+L4T15", "lr2x", "cosine+lr2x",
               "cosine+grazing+mid+afield", "cosine+grazing+mid+afield+T15",
               "cosine+grazing+mid+afield+f16", "cosine+grazing+mid+f16",
               "cosine+grazing+mid+afield+f16+Fd4", "cosine+grazing+mid+afield+f16+occ2",
-              "cosine+grazing+mid+afield+f16+prior", "cosine+grazing+mid+afield+f16+prior+nrm2")
+              "cosine+grazing+mid+afield+f16+prior", "cosine+grazing+mid+afield+f16+prior+nrm2",
+              "cosine+grazing+mid+afield+f16+prior+nrm2+occ2")
 GOALS = {"normal_deg": 6.0, "normal_deg_p95": 15.0, "distance_mae_voxels": 0.15,
          "hit_accuracy": 0.995, "false_miss_rate": 0.003, "isolated_holes_per_million": 20.0}
 

@@ -97,7 +97,7 @@ def dataset_config(rays_per_chunk=32768, poses_per_chunk=16, refresh_every=40):
 def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8192, seed=0,
                  queue=None, dataset=None, learning_rate=None, config=None, midpoints=False,
                  albedo_priority=None, albedo_floor=None, albedo_field=None, prior=False,
-                 normal_priority=None, **train_kw):
+                 normal_priority=None, occlusion_priority=None, **train_kw):
     """Build and train one model; returns ``(model, report, summary)``.
 
     ``config`` (a ModelConfig) overrides :func:`paper_config`; ``midpoints`` sets
@@ -106,7 +106,8 @@ def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8
     the baselines' fixed weighting); ``albedo_field`` a FieldConfig for
     ``ModelConfig.albedo_field`` (preset version 4's separate albedo field); ``prior`` the
     distance prior at the voxel resolution (``FieldConfig.prior_resolution``);
-    ``normal_priority`` the normal task's ``LossConfig.task_priorities`` entry; ``train_kw`` go to
+    ``normal_priority`` / ``occlusion_priority`` those tasks' ``LossConfig.task_priorities``
+    entries; ``train_kw`` go to
     :class:`~nif_cl.training.trainer.TrainConfig` (e.g. ``max_recoveries``)."""
     import dataclasses
 
@@ -124,11 +125,14 @@ def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8
     if prior:
         cfg = dataclasses.replace(cfg, field=dataclasses.replace(
             cfg.field, prior_resolution=int(cfg.resolution)))
-    if normal_priority is not None:
+    if normal_priority is not None or occlusion_priority is not None:
         from nif_cl.nn.loss import TASKS
 
         pr = list(cfg.field.loss.task_priorities)
-        pr[TASKS.index("normal")] = float(normal_priority)
+        if normal_priority is not None:
+            pr[TASKS.index("normal")] = float(normal_priority)
+        if occlusion_priority is not None:
+            pr[TASKS.index("occlusion")] = float(occlusion_priority)
         cfg = dataclasses.replace(cfg, field=dataclasses.replace(
             cfg.field, loss=dataclasses.replace(cfg.field.loss, task_priorities=tuple(pr))))
     t0 = time.perf_counter()

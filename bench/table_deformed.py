@@ -72,7 +72,8 @@ def parse_args(argv=None):
     p.add_argument("--rays", type=int, default=None, help="rays per held-out pose")
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4", "v5", "v6", "v7", "v8", "v9"),
+    p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4", "v5", "v6", "v7", "v8", "v9",
+                                                 "v10"),
                    default="v1",
                    help="training recipe for every preset: v1 (default) the constant rate and "
                         "default ray mix of the earlier tables; v2 a cosine learning-rate decay "
@@ -92,7 +93,8 @@ def parse_args(argv=None):
                         "proposed (preset version 5: v6's training, the cached v6 models "
                         "converted with Model.with_table_dtype); v8 v7 with the distance prior "
                         "for proposed (FieldConfig.prior_resolution = R); v9 v8 with the normal "
-                        "task's priority 2 for proposed."
+                        "task's priority 2 for proposed (preset version 6); v10 v9 with the "
+                        "occlusion task's priority 2 for proposed."
                         " Other recipes than v1 write their triptychs to triptychs_<recipe>/")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
     R = int(cfg["resolution"])
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    if cfg["recipe"] in ("v2", "v4", "v5", "v6", "v7", "v8", "v9"):
+    if cfg["recipe"] in ("v2", "v4", "v5", "v6", "v7", "v8", "v9", "v10"):
         from nif_cl.training.dataset import DatasetConfig
         from common import dataset_config
 
@@ -155,7 +157,7 @@ def main(argv=None) -> int:
         settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
             **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
             "interior_fraction": 0.2}))
-    if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9"):
+    if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10"):
         settings.update(midpoints=True)
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
                                 f"triptychs_{cfg['recipe']}")
@@ -172,19 +174,21 @@ def main(argv=None) -> int:
             if cfg["recipe"] == "v5" and pname == "proposed":
                 # preset version 3: only the uncertainty weighting reads task priorities
                 extra = dict(albedo_priority=ALBEDO_PRIORITY_V3, albedo_floor=ALBEDO_FLOOR_V3)
-            elif cfg["recipe"] in ("v6", "v7", "v8", "v9") and pname == "proposed":
+            elif cfg["recipe"] in ("v6", "v7", "v8", "v9", "v10") and pname == "proposed":
                 # preset version 4: version 2 + the separate albedo field; version 5 the same
                 # with float16 tables (trained as version 4, then converted)
                 extra = dict(albedo_field=DEFAULT_ALBEDO_FIELD)
-                if cfg["recipe"] in ("v7", "v8", "v9"):
+                if cfg["recipe"] in ("v7", "v8", "v9", "v10"):
                     extra["table_dtype"] = "float16"
-                if cfg["recipe"] in ("v8", "v9"):
+                if cfg["recipe"] in ("v8", "v9", "v10"):
                     extra["prior"] = True
-                if cfg["recipe"] == "v9":
+                if cfg["recipe"] in ("v9", "v10"):
                     extra["normal_priority"] = 2.0
+                if cfg["recipe"] == "v10":
+                    extra["occlusion_priority"] = 2.0
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings, **extra)
-            if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9"):
+            if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10"):
                 with_parity_rule(model)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]))
@@ -246,11 +250,12 @@ def main(argv=None) -> int:
                   else 1.0,
                   "proposed_albedo_floor": ALBEDO_FLOOR_V3 if cfg["recipe"] == "v5" else 0.0,
                   "proposed_albedo_field": (DEFAULT_ALBEDO_FIELD.to_dict()
-                                            if cfg["recipe"] in ("v6", "v7", "v8", "v9") else None),
-                  "proposed_table_dtype": "float16" if cfg["recipe"] in ("v7", "v8", "v9") else
+                                            if cfg["recipe"] in ("v6", "v7", "v8", "v9", "v10") else None),
+                  "proposed_table_dtype": "float16" if cfg["recipe"] in ("v7", "v8", "v9", "v10") else
                   "float32",
-                  "proposed_prior_resolution": R if cfg["recipe"] in ("v8", "v9") else 0,
-                  "proposed_normal_priority": 2.0 if cfg["recipe"] == "v9" else 1.0,
+                  "proposed_prior_resolution": R if cfg["recipe"] in ("v8", "v9", "v10") else 0,
+                  "proposed_normal_priority": 2.0 if cfg["recipe"] in ("v9", "v10") else 1.0,
+                  "proposed_occlusion_priority": 2.0 if cfg["recipe"] == "v10" else 1.0,
                   "hole_threshold_of_triptychs": DEFAULT_HOLE_THRESHOLD,
                   "poses": int(cfg["poses"]), "rays": int(cfg["rays"]),
                   "presets": cfg["presets"], "ray_mix": list(ev.DEFAULT_RAY_MIX),
