@@ -521,3 +521,38 @@ def test_parity_rule_needs_k1(mesh):
         QueryEngine(m.traverser(), m.field, 2, parity=1)
     with pytest.raises(ValueError, match="parity_rule must be True or False"):
         preset("proposed", parity_rule="yes")
+
+
+def test_engine_with_distance_prior(mesh):
+    """FieldConfig.prior_resolution through the whole query: the engine (the prior columns
+    written on the device after each window's encoding) against the float64 host-window twin
+    (which runs the field's host path, the same columns) within 1e-12 as above; and the
+    prior's columns matter: the same model with the prior block zeroed decides other rays
+    and shades its hits otherwise.
+    The tables are scrambled (fixture ``model``'s reason), the prior drawn in +-2."""
+    import dataclasses
+
+    require(None, "fp64")
+    cfg = preset("proposed", resolution=R, segments_per_query=2, max_segments=2)
+    cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, prior_resolution=8))
+    m = Model(mesh, deform.Twist(), cfg, seed=3)
+    assert m.field.n_in == 4 * 42 + 2 + 4
+    p = m.field.get_params()
+    b = m.field.layout["encoding"]
+    rng = np.random.default_rng(8)
+    p[b.offset:b.end] = rng.uniform(-3.0, 3.0, b.size)
+    pb = m.field.layout["prior"]
+    p[pb.offset:pb.end] = rng.uniform(-2.0, 2.0, pb.size)
+    w = m.field.layout["mlp"]
+    p[w.offset:w.end] *= 4.0            # so the prior columns move the decisions
+    m.field.set_params(p)
+    theta = np.array([0.9])
+    o, d, tmin = rays_for(m, theta, 2000, np.random.default_rng(22))
+    a = m.trace(o, d, theta, tmin=tmin)
+    _assert_same(a, _ref_query(m, o, d, theta, tmin=tmin), 1e-12, "prior")
+    p[pb.offset:pb.end] = 0.0
+    m.field.set_params(p)
+    z = m.trace(o, d, theta, tmin=tmin)
+    both = a["hit"] & z["hit"]
+    assert (a["hit"] != z["hit"]).sum() > 0 and both.sum() > 100
+    assert np.abs(a["normal"][both] - z["normal"][both]).max() > 1e-3
