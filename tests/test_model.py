@@ -496,4 +496,6 @@ def test_render_hole_pass_on_a_model(model, saved):
         assert np.array_equal(getattr(auto, k)[f], getattr(lo, k)[f]), k
     # (``saved`` trained the model 40 steps) a few isolated misses are filled at this size,
     # so the checks above are not vacuous
-    assert render._isolated_misses(plain.hit).any() and f.any()
+    from nif_cl.evaluation import metrics
+
+    assert metrics.isolated_misses(plain.hit).any() and f.any()

@@ -44,6 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["compare", "mean_over_poses", "METRIC_NAMES", "image_metrics", "isolated_holes",
+           "isolated_misses",
            "IMAGE_METRIC_NAMES", "HOLE_MIN_NEIGHBOURS"]
 
 METRIC_NAMES = (
@@ -73,11 +74,22 @@ def isolated_holes(pred_hit, ref_hit, min_neighbours: int = HOLE_MIN_NEIGHBOURS)
     if ph.shape != rh.shape or ph.ndim != 2:
         raise ValueError(f"hit masks must be 2-D images of one shape, got {ph.shape} and "
                          f"{rh.shape}")
-    pad = np.pad(ph, 1).astype(np.int32)
-    H, W = ph.shape
+    return rh & isolated_misses(ph, min_neighbours)
+
+
+def isolated_misses(hit, min_neighbours: int = HOLE_MIN_NEIGHBOURS) -> np.ndarray:
+    """``(H, W) bool``: the misses of the 2-D hit mask ``hit`` at least ``min_neighbours``
+    of whose 8 neighbours are hits (pixels outside the image count as misses): the
+    speckles of :func:`isolated_holes` seen from the image alone (what the render's hole
+    pass retries)."""
+    h = np.asarray(hit, dtype=bool)
+    if h.ndim != 2:
+        raise ValueError(f"the hit mask must be a 2-D image, got shape {h.shape}")
+    pad = np.pad(h, 1).astype(np.int32)
+    H, W = h.shape
     count = sum(pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
                 for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
-    return rh & ~ph & (count >= int(min_neighbours))
+    return ~h & (count >= int(min_neighbours))
 
 
 def image_metrics(pred_hit, ref_hit, pred_normal=None, ref_normal=None, pred_t=None,

@@ -88,17 +88,6 @@ DEFAULT_HOLE_THRESHOLD = metrics.DEFAULT_HOLE_THRESHOLD
 HOLE_PASSES = 3
 
 
-def _isolated_misses(hit: np.ndarray, min_neighbours: int = metrics.HOLE_MIN_NEIGHBOURS):
-    """``(H, W) bool``: misses at least ``min_neighbours`` of whose 8 neighbours are hits
-    (pixels outside the image count as misses): the speckles of
-    :func:`nif_cl.evaluation.metrics.isolated_holes`, seen from the image alone."""
-    pad = np.pad(hit, 1).astype(np.int32)
-    H, W = hit.shape
-    count = sum(pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
-                for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
-    return ~hit & (count >= int(min_neighbours))
-
-
 def _store(img: Image, rows, cols, q) -> np.ndarray:
     """Write query results ``q`` into pixels ``(rows, cols)`` of ``img``; returns their hits."""
     hit = np.asarray(q["hit"], bool)
@@ -157,7 +146,7 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
         return img
     tried = np.zeros((h, w), bool)
     for _ in range(HOLE_PASSES):
-        todo = _isolated_misses(img.hit) & ~tried
+        todo = metrics.isolated_misses(img.hit) & ~tried
         if not todo.any():
             break
         tried |= todo
