@@ -58,8 +58,9 @@ def parse_args(argv=None):
 
 # Full-run settings, chosen so the whole script (training ~2.5 min, rest ~20 s) stays within
 # 3 minutes on the 2-core development machine (PoCL CPU) at its usual speed; that shared
-# machine's speed varies ~2x: on 2026-12-22 the version-5 run took 300 s, and the version-6
-# run 204 s in a later session that day (README's figures).
+# machine's speed varies ~2x: on 2026-12-22 the version-6 run took 173 s and the version-5
+# run 164 s in the same hour, another version-6 run 204 s, a version-5 run 300 s in an
+# earlier session (README's figures).
 FULL = dict(resolution=32, steps=2000, batch_size=8192, eval_poses=8, eval_rays=8192, size=256)
 QUICK = dict(resolution=16, steps=100, batch_size=4096, eval_poses=2, eval_rays=1000, size=48)
 
