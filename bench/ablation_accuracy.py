@@ -83,7 +83,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-from common import camera_for, cpu_info, make_family, write_json  # noqa: E402
+from common import camera_for, make_family, print_device, write_json  # noqa: E402
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import metrics  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
@@ -153,11 +153,9 @@ def row_configs(name, resolution, steps):
             enc = dataclasses.replace(cfg.field.encoding, n_features_per_level=4)
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(cfg.field, encoding=enc))
         elif part[:3] in ("occ", "nrm") and part[3:].replace(".", "", 1).isdigit():
-            loss = cfg.field.loss
-            pr = list(loss.task_priorities)
-            pr[0 if part.startswith("occ") else 2] = float(part[3:])
-            cfg = dataclasses.replace(cfg, field=dataclasses.replace(
-                cfg.field, loss=dataclasses.replace(loss, task_priorities=tuple(pr))))
+            task = "occlusion" if part.startswith("occ") else "normal"
+            cfg = dataclasses.replace(cfg, field=cfg.field.with_task_priority(
+                task, float(part[3:])))
         elif part == "prior":
             cfg = dataclasses.replace(cfg, field=dataclasses.replace(
                 cfg.field, prior_resolution=resolution))
@@ -271,9 +269,7 @@ def main(argv=None):
     if not (out_path.parent.is_dir() and (not out_path.exists() or out_path.is_file())):
         raise SystemExit(f"cannot write {out_path}")
     q = runtime.default_queue()
-    dev, cpu = runtime.device_name(q), cpu_info()
-    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical "
-          f"CPUs)", flush=True)
+    dev, cpu = print_device(q)
     raw = data.load(args.scene)
     fam = make_family(args.deformation)
     results = {"settings": vars(args), "device": dev, "cpu": cpu, "goals": GOALS, "rows": {}}

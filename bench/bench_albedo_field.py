@@ -34,7 +34,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-from common import cpu_info, med, outside_in_rays, timed, write_json  # noqa: E402
+from common import med, outside_in_rays, print_device, timed, write_json  # noqa: E402
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.geometry import deform  # noqa: E402
 from nif_cl.geometry.grid import DeformedGrid  # noqa: E402
@@ -60,9 +60,7 @@ def main(argv=None):
     if not out_path.parent.is_dir() or (out_path.exists() and not out_path.is_file()):
         raise SystemExit(f"cannot write {out_path}")
     q = runtime.default_queue()
-    dev, cpu = runtime.device_name(q), cpu_info()
-    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical "
-          f"CPUs)", flush=True)
+    dev, cpu = print_device(q)
     fam = deform.Twist()
     mesh = data.load(args.scene)
     R = int(args.resolution)

@@ -29,7 +29,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-from common import cpu_info, med, timed, write_json  # noqa: E402
+from common import med, print_device, timed, write_json  # noqa: E402
 from nif_cl import runtime  # noqa: E402
 from nif_cl.nn.encoding import Encoding, EncodingConfig, round_tables_half  # noqa: E402
 
@@ -47,9 +47,7 @@ def main(argv=None):
     out_path = Path(a.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     q = runtime.default_queue()
-    dev, cpu = runtime.device_name(q), cpu_info()
-    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical "
-          "CPUs)", flush=True)
+    dev, cpu = print_device(q)
     cfg = EncodingConfig()
     encs = {"float32": Encoding(cfg, q, half_decode="bits"),
             "float16 bits": Encoding(cfg, q, half_decode="bits"),

@@ -125,16 +125,10 @@ def train_preset(mesh, family, preset_name, *, resolution=32, steps=600, batch=8
     if prior:
         cfg = dataclasses.replace(cfg, field=dataclasses.replace(
             cfg.field, prior_resolution=int(cfg.resolution)))
-    if normal_priority is not None or occlusion_priority is not None:
-        from nif_cl.nn.loss import TASKS
-
-        pr = list(cfg.field.loss.task_priorities)
-        if normal_priority is not None:
-            pr[TASKS.index("normal")] = float(normal_priority)
-        if occlusion_priority is not None:
-            pr[TASKS.index("occlusion")] = float(occlusion_priority)
-        cfg = dataclasses.replace(cfg, field=dataclasses.replace(
-            cfg.field, loss=dataclasses.replace(cfg.field.loss, task_priorities=tuple(pr))))
+    for task, priority in (("normal", normal_priority), ("occlusion", occlusion_priority)):
+        if priority is not None:
+            cfg = dataclasses.replace(cfg, field=cfg.field.with_task_priority(
+                task, float(priority)))
     t0 = time.perf_counter()
     model = Model(mesh, family, cfg, queue=queue, seed=int(seed))
     t_build = time.perf_counter() - t0
@@ -400,6 +394,15 @@ def outside_in_rays(lo, hi, n, rng, spread=1.0):
     h = 0.5 * spread
     d = c + rng.uniform(-h, h, (n, 3)) * (hi - lo) - o
     return o, d
+
+
+def print_device(queue) -> tuple:
+    """Print the OpenCL device and the CPU (model, vector ISA, logical CPUs) a benchmark
+    measures on; returns ``(device name, cpu_info())`` for its JSON."""
+    dev, cpu = runtime.device_name(queue), cpu_info()
+    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical "
+          "CPUs)", flush=True)
+    return dev, cpu
 
 
 def cpu_info() -> dict:

@@ -26,7 +26,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import camera_for, cpu_info, with_parity_rule, write_json  # noqa: E402
+from common import camera_for, print_device, with_parity_rule, write_json  # noqa: E402
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.evaluation import metrics, render  # noqa: E402
@@ -73,9 +73,7 @@ def main(argv=None):
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     q = runtime.default_queue()
-    dev, cpu = runtime.device_name(q), cpu_info()
-    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical "
-          f"CPUs)", flush=True)
+    dev, cpu = print_device(q)
     results = {"settings": vars(args), "device": dev, "cpu": cpu, "models": []}
     for path, mesh in zip(args.model, args.mesh):
         model = Model.load(path, queue=q, mesh=data.load(mesh))

@@ -22,7 +22,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import cpu_info, make_family, write_json  # noqa: E402
+from common import make_family, print_device, write_json  # noqa: E402
 from nif_cl import runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.model.model import Model, preset  # noqa: E402
@@ -91,9 +91,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(HERE / "results" / "multi_material.json"))
     args = ap.parse_args(argv)
     q = runtime.default_queue()
-    dev, cpu = runtime.device_name(q), cpu_info()
-    print(f"device: {dev}\ncpu: {cpu['model']} ({cpu['isa']}, {cpu['logical_cpus']} logical "
-          f"CPUs)", flush=True)
+    dev, cpu = print_device(q)
     mesh = robot_part()
     fam = make_family(args.deformation)
     print(f"robot part: {mesh.n_faces} triangles, {mesh.n_materials} materials", flush=True)

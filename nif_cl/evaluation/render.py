@@ -88,14 +88,17 @@ DEFAULT_HOLE_THRESHOLD = metrics.DEFAULT_HOLE_THRESHOLD
 HOLE_PASSES = 3
 
 
-def _store(img: Image, rows, cols, q) -> np.ndarray:
-    """Write query results ``q`` into pixels ``(rows, cols)`` of ``img``; returns their hits."""
-    hit = np.asarray(q["hit"], bool)
-    img.hit[rows, cols] = hit
-    img.t[rows, cols] = np.where(hit, np.asarray(q["t"], np.float64), np.inf)
-    img.normal[rows, cols] = np.where(hit[:, None], np.asarray(q["normal"], np.float64), 0.0)
-    img.albedo[rows, cols] = np.where(hit[:, None], np.asarray(q["albedo"], np.float64), 0.0)
-    img.material[rows, cols] = np.where(hit, np.asarray(q["material"]), -1)
+def _store(img: Image, where, q, shape) -> np.ndarray:
+    """Write query results ``q`` into the pixels ``img.<channel>[where]`` (``shape``: their
+    pixel shape, e.g. a tile's ``(rows, width)`` or ``(n,)`` picked pixels); returns their
+    hits."""
+    hit = np.asarray(q["hit"], bool).reshape(shape)
+    img.hit[where] = hit
+    img.t[where] = np.where(hit, np.asarray(q["t"], np.float64).reshape(shape), np.inf)
+    for k in ("normal", "albedo"):
+        getattr(img, k)[where] = np.where(hit[..., None], np.asarray(q[k], np.float64)
+                                          .reshape(shape + (3,)), 0.0)
+    img.material[where] = np.where(hit, np.asarray(q["material"]).reshape(shape), -1)
     return hit
 
 
@@ -139,9 +142,7 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         o, d = camera.rays(rows=(r0, r1))
-        q = model.trace(o, d, theta, **kw)
-        yy, xx = np.divmod(np.arange((r1 - r0) * w), w)
-        _store(img, yy + r0, xx, q)
+        _store(img, np.s_[r0:r1], model.trace(o, d, theta, **kw), shape=(r1 - r0, w))
     if hole_threshold is None:
         return img
     tried = np.zeros((h, w), bool)
@@ -159,7 +160,8 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
             o, d = camera.rays(rows=(r0, r1))
             k = (ys[sel] - r0) * w + xs[sel]
             q = model.trace(o[k], d[k], theta, **{**kw, "hit_threshold": float(hole_threshold)})
-            img.filled[ys[sel], xs[sel]] = _store(img, ys[sel], xs[sel], q)
+            px = (ys[sel], xs[sel])
+            img.filled[px] = _store(img, px, q, shape=(len(k),))
     return img
 
 

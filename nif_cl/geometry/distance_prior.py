@@ -9,8 +9,8 @@ units of the grid's cell ``1/Rp``, clamped to ``±PRIOR_CLAMP_VOXELS``.  The res
 pose-independent, and the network sees rest points only, so one grid serves every pose.
 
 Cost: one closest-point and one winding-number query per vertex, ``(Rp+1)^3`` of them
-(35 937 at ``Rp = 32``); a bound on ``Rp`` (:data:`nif_cl.nn.prior.MAX_PRIOR_RESOLUTION`)
-bounds the memory.
+(35 937 at ``Rp = 32``); a bound on ``Rp`` (:data:`MAX_PRIOR_RESOLUTION`) bounds the
+memory.
 """
 from __future__ import annotations
 
@@ -18,10 +18,12 @@ import numpy as np
 
 from .voxelize import as_vertices_faces
 
-__all__ = ["PRIOR_CLAMP_VOXELS", "prior_values", "signed_distance"]
+__all__ = ["MAX_PRIOR_RESOLUTION", "PRIOR_CLAMP_VOXELS", "prior_values", "signed_distance"]
 
 #: the prior's values are clamped to this many grid cells either side of the surface
 PRIOR_CLAMP_VOXELS = 2.0
+#: largest prior resolution (513^3 floats = 540 MB would be the next step up)
+MAX_PRIOR_RESOLUTION = 512
 
 
 def signed_distance(mesh, points) -> np.ndarray:
@@ -40,8 +42,6 @@ def signed_distance(mesh, points) -> np.ndarray:
 def prior_values(mesh, resolution: int, clamp: float = PRIOR_CLAMP_VOXELS) -> np.ndarray:
     """``(Rp+1, Rp+1, Rp+1)`` float64 indexed ``[x, y, z]``: the clamped signed distance of
     ``mesh`` (rest-cube coordinates) at the grid vertices ``(i, j, k)/Rp``, in cells."""
-    from ..nn.prior import MAX_PRIOR_RESOLUTION
-
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or \
             not 1 <= int(resolution) <= MAX_PRIOR_RESOLUTION:
         raise ValueError(f"prior resolution must be an integer in [1, {MAX_PRIOR_RESOLUTION}],"

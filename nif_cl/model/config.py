@@ -25,7 +25,7 @@ import numpy as np
 from ..config import Config
 from ..nn.encoding import EncodingConfig
 from ..nn.field import FieldConfig
-from ..nn.loss import TASKS, LossConfig
+from ..nn.loss import LossConfig
 from ..nn.network import NetworkConfig
 from ..rt.windows import DISTANCE_SPACES, NORMAL_SPACES
 
@@ -286,11 +286,8 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
         base = half_tables(base)
     if version >= 6 and name == "proposed" and "field" not in overrides:
         R = int(overrides.get("resolution", base.resolution))
-        f = dataclasses.replace(base.field, prior_resolution=R)
-        pr = list(f.loss.task_priorities)
-        pr[TASKS.index("normal")] = NORMAL_PRIORITY_V6
         base = dataclasses.replace(base, field=dataclasses.replace(
-            f, loss=dataclasses.replace(f.loss, task_priorities=tuple(pr))))
+            base.field, prior_resolution=R).with_task_priority("normal", NORMAL_PRIORITY_V6))
     return dataclasses.replace(base, **overrides)
 
 

@@ -75,7 +75,7 @@ import numpy as np
 
 from .. import runtime
 from ..config import Config
-from .prior import DistancePrior
+from .prior import MAX_PRIOR_RESOLUTION, DistancePrior
 from .encoding import Encoding, EncodingConfig
 from .loss import LOSS_OUT_SIZE, TASKS, Loss, LossConfig, LossTerms, check_targets, output_columns
 from .network import Network, NetworkConfig
@@ -162,8 +162,6 @@ class FieldConfig(Config):
             raise ValueError(f"FieldConfig.midpoints must be True or False, got "
                              f"{self.midpoints!r}")
         object.__setattr__(self, "midpoints", bool(self.midpoints))
-        from .prior import MAX_PRIOR_RESOLUTION
-
         v = self.prior_resolution
         if not _is_int(v) or not (int(v) == 0 or 1 <= int(v) <= MAX_PRIOR_RESOLUTION):
             raise ValueError(f"FieldConfig.prior_resolution must be 0 (no prior) or an integer "
@@ -186,7 +184,14 @@ class FieldConfig(Config):
         """This config with the albedo task's priority (``LossConfig.task_priorities``) set
         to ``priority`` and, when given, its loss floor (``LossConfig.loss_floors``) to
         ``floor``; the other tasks' stay as they are."""
-        i = TASKS.index("albedo")
+        return self.with_task_priority("albedo", priority, floor)
+
+    def with_task_priority(self, task: str, priority: float,
+                           floor: float | None = None) -> "FieldConfig":
+        """This config with ``task``'s (one of :data:`~nif_cl.nn.loss.TASKS`) priority
+        (``LossConfig.task_priorities``) set to ``priority`` and, when given, its loss floor
+        (``LossConfig.loss_floors``) to ``floor``; the other tasks' stay as they are."""
+        i = TASKS.index(task)
         pr = list(self.loss.task_priorities)
         pr[i] = priority
         fl = list(self.loss.loss_floors)
@@ -291,6 +296,7 @@ class NeuralField:
         self._off_enc = lay["encoding"].offset
         self._off_mlp = lay["mlp"].offset
         self._off_loss = lay["loss"].offset
+        self._off_prior = lay["prior"].offset if self.prior is not None else None
         if config.encoding.grad_mode == "auto" and self.info.is_cpu:
             self.grad_mode = "private"
         else:
@@ -584,7 +590,7 @@ class NeuralField:
         if c.n_flags:
             self.encoding.write_flags(flags, inputs, c.n_encoded)
         if self.prior is not None:
-            self.prior.forward(self.store.params, self.layout["prior"].offset, pe, ve, inputs,
+            self.prior.forward(self.store.params, self._off_prior, pe, ve, inputs,
                                c.n_encoded + c.n_flags)
         return pe, ve
 

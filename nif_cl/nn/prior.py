@@ -24,11 +24,9 @@ from __future__ import annotations
 import numpy as np
 
 from .. import runtime
+from ..geometry.distance_prior import MAX_PRIOR_RESOLUTION
 
 __all__ = ["DistancePrior", "MAX_PRIOR_RESOLUTION"]
-
-#: largest ``prior_resolution`` (513^3 floats = 540 MB would be the next step up)
-MAX_PRIOR_RESOLUTION = 512
 
 
 class DistancePrior:
