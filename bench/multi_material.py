@@ -13,6 +13,7 @@ evaluated on ``--poses`` held-out poses × ``--rays`` rays against the exact def
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -88,6 +89,9 @@ def main(argv=None):
     ap.add_argument("--poses", type=int, default=6)
     ap.add_argument("--rays", type=int, default=4096)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--priority", action="append", default=[], metavar="TASK=P",
+                    help="a task priority on top of the preset's (FieldConfig.with_task_priority), "
+                         "e.g. material=3; repeatable; the row is named after it")
     ap.add_argument("--out", default=str(HERE / "results" / "multi_material.json"))
     args = ap.parse_args(argv)
     q = runtime.default_queue()
@@ -101,6 +105,11 @@ def main(argv=None):
             "false_hit_rate", "material_accuracy")
     for v in [int(x) for x in args.versions.split(",") if x.strip()]:
         cfg = preset("proposed", version=v, resolution=32)
+        tag = ""
+        for item in args.priority:
+            task, _, p = item.partition("=")
+            cfg = dataclasses.replace(cfg, field=cfg.field.with_task_priority(task, float(p)))
+            tag += f"+{task[:3]}{float(p):g}"
         model = Model(mesh, fam, cfg, queue=q, seed=args.seed)
         t0 = time.perf_counter()
         train(model, TrainConfig(steps=args.steps, batch_size=args.batch, seed=args.seed,
@@ -114,9 +123,9 @@ def main(argv=None):
         row = {"vs_exact": {k: res["vs_exact"][k] for k in keys},
                "linearized_vs_exact": {k: res["linearized_vs_exact"][k] for k in keys},
                "model_bytes": int(model.nbytes), "train_s": train_s}
-        out["rows"][f"version{v}"] = row
+        out["rows"][f"version{v}{tag}"] = row
         e, lin = row["vs_exact"], row["linearized_vs_exact"]
-        print(f"version {v}: " + ", ".join(f"{k} {e[k]:.4g}" for k in keys)
+        print(f"version {v}{tag}: " + ", ".join(f"{k} {e[k]:.4g}" for k in keys)
               + " | linearization alone: " + ", ".join(f"{k} {lin[k]:.4g}" for k in keys)
               + f" | {model.nbytes / 1e3:.0f} KB, train {train_s:.0f} s", flush=True)
         write_json(out, args.out)

@@ -46,7 +46,7 @@ CLI_DEFORMATIONS = ("twist", "bend", "taper", "stretch", "wave", "skinning")
 #: query results, reference, error maps and previews in memory at once, a few hundred
 #: bytes a pixel (about 8 GiB at this bound).
 from .evaluation.camera import MAX_RENDER_PIXELS  # noqa: E402  (one bound for Camera and the CLI)
-from .evaluation.metrics import DEFAULT_HOLE_THRESHOLD  # noqa: E402
+from .evaluation.metrics import DEFAULT_HOLE_DEPTH_THRESHOLD, DEFAULT_HOLE_THRESHOLD  # noqa: E402
 
 
 class UserError(ValueError):
@@ -281,16 +281,17 @@ def _camera_for(model, thetas, width, height, azimuth, elevation):
                         width=width, height=height)
 
 
-def parse_hole_threshold(text) -> float | None:
-    """``--hole-threshold``: a number in (0, 1), or ``none`` (no hole pass)."""
+def parse_hole_threshold(text, option="--hole-threshold") -> float | None:
+    """``--hole-threshold`` / ``--hole-depth-threshold``: a number in (0, 1), or ``none``
+    (no hole pass / no depth-guided stage)."""
     if str(text).strip().lower() == "none":
         return None
     try:
         v = float(text)
     except ValueError:
-        raise UserError(f"--hole-threshold {text!r} is neither a number nor 'none'") from None
+        raise UserError(f"{option} {text!r} is neither a number nor 'none'") from None
     if not 0.0 < v < 1.0:
-        raise UserError(f"--hole-threshold must be in (0, 1) or 'none', got {text!r}")
+        raise UserError(f"{option} must be in (0, 1) or 'none', got {text!r}")
     return v
 
 
@@ -478,6 +479,7 @@ def _cmd_render(args) -> int:
     if args.keyframes is not None and args.pose is not None:
         raise UserError("give --pose or --keyframes, not both")
     hole = parse_hole_threshold(args.hole_threshold)
+    hole_depth = parse_hole_threshold(args.hole_depth_threshold, "--hole-depth-threshold")
     model = load_model(args.model, q, mesh=args.mesh)
     deformation = model.deformation
     rest = model.mesh  # the rest-cube mesh when --mesh was given
@@ -493,7 +495,7 @@ def _cmd_render(args) -> int:
                           args.azimuth, args.elevation)
         t0 = time.perf_counter()
         r = render.render_animation(model, cam, keys, args.frames, out, mesh=rest, queue=q,
-                                    hole_threshold=hole)
+                                    hole_threshold=hole, hole_depth_threshold=hole_depth)
         print(f"rendered {args.frames} frames ({args.width}x{args.height}) in "
               f"{time.perf_counter() - t0:.1f} s; animated preview {out / 'frame.gif'}")
         print(f"wrote {len(r['files'])} files to {out}")
@@ -502,7 +504,8 @@ def _cmd_render(args) -> int:
              else np.asarray(deformation.default_theta(), np.float64))
     cam = _camera_for(model, theta, args.width, args.height, args.azimuth, args.elevation)
     t0 = time.perf_counter()
-    img = render.render(model, cam, theta, hole_threshold=hole)
+    img = render.render(model, cam, theta, hole_threshold=hole,
+                        hole_depth_threshold=hole_depth)
     dt = time.perf_counter() - t0
     filled = "" if hole is None else \
         f"; the hole pass filled {int(img.filled.sum())} isolated misses"
@@ -645,6 +648,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "again deciding at p(hit) > P (default: %(default)s); 'none': no pass, "
                    "every pixel its ray's "
                    "plain answer")
+    r.add_argument("--hole-depth-threshold", default=str(DEFAULT_HOLE_DEPTH_THRESHOLD),
+                   metavar="P|none",
+                   help="the hole pass's depth-guided stage: an isolated miss left whose hit "
+                   "neighbours lie within 2 voxels of depth is traced once more over those "
+                   "depths (+- 1 voxel) deciding at p(hit) > P (default: %(default)s); "
+                   "'none': no such stage")
     r.set_defaults(func=_cmd_render)
 
     i = sub.add_parser("info", parents=[common], help="configs, memory, device of a model")

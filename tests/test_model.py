@@ -474,16 +474,18 @@ def test_per_call_hit_threshold(model):
 def test_render_hole_pass_on_a_model(model, saved):
     """render()'s hole pass on a real model: pixels it did not fill are the plain render's
     (hole_threshold=None) bit for bit, and each filled pixel is exactly
-    model.trace(..., hit_threshold=DEFAULT_HOLE_THRESHOLD) of its ray; the pass only ever
-    adds hits, at pixels that missed."""
-    from nif_cl.evaluation import render
+    model.trace(..., hit_threshold=DEFAULT_HOLE_THRESHOLD) of its ray (the depth-guided
+    stage off); the pass only ever adds hits, at pixels that missed.  With the depth-guided
+    stage (the default) every pixel it adds is exactly model.trace of its ray over its hit
+    neighbours' depths +- 1 voxel at DEFAULT_HOLE_DEPTH_THRESHOLD."""
+    from nif_cl.evaluation import metrics, render
     from nif_cl.evaluation.camera import Camera
 
     theta = np.array([0.8])
     cam = Camera(eye=(0.5, -1.2, 0.7), target=(0.5, 0.5, 0.5), fov_deg=45, width=40,
                  height=36)
     plain = render.render(model, cam, theta, hole_threshold=None)
-    auto = render.render(model, cam, theta)
+    auto = render.render(model, cam, theta, hole_depth_threshold=None)
     assert plain.filled is not None and not plain.filled.any()
     f = auto.filled
     assert not (f & plain.hit).any() and (auto.hit == (plain.hit | f)).all()
@@ -496,6 +498,27 @@ def test_render_hole_pass_on_a_model(model, saved):
         assert np.array_equal(getattr(auto, k)[f], getattr(lo, k)[f]), k
     # (``saved`` trained the model 40 steps) a few isolated misses are filled at this size,
     # so the checks above are not vacuous
-    from nif_cl.evaluation import metrics
-
     assert metrics.isolated_misses(plain.hit).any() and f.any()
+    # the depth-guided stage: it only adds hits to what the threshold passes left
+    full = render.render(model, cam, theta)
+    g = full.filled & ~f
+    assert (full.hit == (auto.hit | g)).all()
+    for k in ("hit", "t", "normal", "albedo", "material"):
+        assert np.array_equal(getattr(full, k)[~g], getattr(auto, k)[~g]), k
+    # (the stage adds a few pixels on this 40-step model: 4 of the 6 misses left isolated)
+    assert g.any()
+    ys, xs = np.nonzero(g)
+    # each added pixel whose neighbours the stage saw as they are in ``auto`` (no other
+    # added pixel beside it): its ray over the neighbours' depths +- 1 voxel at 0.001
+    lone = np.array([g[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].sum() == 1
+                     for y, x in zip(ys, xs)])
+    ys, xs = ys[lone], xs[lone]
+    assert len(ys)
+    a, b = metrics.neighbour_depths(auto.hit, auto.t, ys, xs)
+    m = metrics.HOLE_DEPTH_MARGIN_VOXELS / model.resolution
+    k = ys * cam.width + xs
+    q = model.trace(o[k], d[k], theta, tmin=a - m, tmax=b + m,
+                    hit_threshold=render.DEFAULT_HOLE_DEPTH_THRESHOLD)
+    assert q["hit"].all()
+    np.testing.assert_array_equal(q["t"], full.t[ys, xs])
+    np.testing.assert_array_equal(q["normal"], full.normal[ys, xs])

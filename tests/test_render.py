@@ -170,3 +170,79 @@ def test_hole_pass_fills_isolated_misses_only():
     for bad in (0.0, 1.0, "x", True, -1):
         with pytest.raises(ValueError, match="hole_threshold"):
             render.render(m, cam, np.array([1.0]), hole_threshold=bad)
+
+
+class DepthSphere(ThresholdSphere):
+    """ThresholdSphere with a voxel size (``resolution``), per-pixel depth offsets and the
+    ``tmin`` / ``tmax`` interval (open) that the depth-guided stage passes."""
+
+    resolution = 32
+
+    def __init__(self, camera, p, offset):
+        super().__init__(camera, p)
+        self.offset = np.asarray(offset, np.float64).ravel()
+        self.intervals = []
+
+    def trace(self, o, d, theta, hit_threshold=None, tmin=0.0, tmax=np.inf):
+        q = super().trace(o, d, theta, hit_threshold)
+        idx = self.calls[-1][0]
+        t = q["t"] + self.offset[idx]
+        t0 = np.broadcast_to(np.asarray(tmin, np.float64), t.shape)
+        t1 = np.broadcast_to(np.asarray(tmax, np.float64), t.shape)
+        self.intervals.append((idx, np.array(t0), np.array(t1)))
+        q["hit"] = q["hit"] & (t > t0) & (t < t1)
+        q["t"] = np.where(q["hit"], t, np.inf)
+        return q
+
+
+def test_hole_pass_depth_guided_stage():
+    """hole_depth_threshold=x: after the threshold passes, an isolated miss whose hit
+    neighbours' depths span < HOLE_DEPTH_SPREAD_VOXELS voxels is traced once more over those
+    depths +- HOLE_DEPTH_MARGIN_VOXELS voxel deciding at x; a miss between neighbours at
+    different depths (a gap between two surfaces) is not retried; a surface of its own
+    outside the interval stays a miss; None (or no hole pass) skips the stage; a model
+    without an integer resolution is refused."""
+    cam = Camera(eye=(0.5, -1.5, 0.5), target=(0.5, 0.5, 0.5), fov_deg=20, width=41, height=41)
+    p = np.full((41, 41), 0.9)
+    off = np.zeros((41, 41))
+    p[20, 20] = 0.01                      # below 0.05, above 0.001: the depth stage's
+    p[12, 26] = 0.0005                    # below both: stays a miss
+    p[28, 20] = 0.01                      # its neighbours above lie 0.2 deeper: a "gap"
+    off[27, 19:22] = 0.2
+    p[14, 14] = 0.01                      # its own surface 0.3 behind its neighbours'
+    off[14, 14] = 0.3
+    args = (cam, np.array([1.0]))
+    m = DepthSphere(cam, p, off)
+    without = render.render(m, *args, hole_threshold=0.05, hole_depth_threshold=None)
+    assert not without.hit[20, 20] and len(m.intervals) == 2       # first pass + one pass
+    m = DepthSphere(cam, p, off)
+    auto = render.render(m, *args, hole_threshold=0.05)            # not a Model: no stage
+    assert np.array_equal(auto.hit, without.hit) and len(m.intervals) == 2
+    m = DepthSphere(cam, p, off)
+    img = render.render(m, *args, hole_threshold=0.05, hole_depth_threshold=0.001)
+    want = without.filled.copy()
+    want[20, 20] = True
+    assert np.array_equal(img.filled, want)
+    assert not img.hit[12, 26] and not img.hit[28, 20] and not img.hit[14, 14]
+    # the stage's call: one threshold, the pixels with a tight neighbourhood, their intervals
+    assert [thr for _, thr in m.calls] == [None, 0.05, 0.001]
+    idx, t0, t1 = m.intervals[2]
+    px = lambda y, x: y * 41 + x  # noqa: E731
+    assert set(idx.tolist()) == {px(20, 20), px(12, 26), px(14, 14)}
+    nb = [(y, x) for y in (19, 20, 21) for x in (19, 20, 21) if (y, x) != (20, 20)]
+    depths = np.array([img.t[y, x] for y, x in nb])
+    i = int(np.nonzero(idx == px(20, 20))[0][0])
+    assert t0[i] == pytest.approx(depths.min() - 1 / 32, abs=1e-12)
+    assert t1[i] == pytest.approx(depths.max() + 1 / 32, abs=1e-12)
+    full = render.render(SphereModel(), *args)
+    assert img.t[20, 20] == full.t[20, 20] and t0[i] < img.t[20, 20] < t1[i]
+    # no hole pass: no depth stage either
+    m = DepthSphere(cam, p, off)
+    render.render(m, *args, hole_threshold=None, hole_depth_threshold=0.001)
+    assert len(m.calls) == 1
+    for bad in (0.0, 1.0, "x", True):
+        with pytest.raises(ValueError, match="hole_depth_threshold"):
+            render.render(m, *args, hole_threshold=0.05, hole_depth_threshold=bad)
+    m2 = ThresholdSphere(cam, p)              # no resolution attribute
+    with pytest.raises(ValueError, match="resolution"):
+        render.render(m2, *args, hole_threshold=0.05, hole_depth_threshold=0.001)

@@ -45,7 +45,7 @@ import numpy as np
 
 __all__ = ["compare", "mean_over_poses", "METRIC_NAMES", "image_metrics", "isolated_holes",
            "isolated_misses",
-           "IMAGE_METRIC_NAMES", "HOLE_MIN_NEIGHBOURS"]
+           "IMAGE_METRIC_NAMES", "HOLE_MIN_NEIGHBOURS", "neighbour_depths"]
 
 METRIC_NAMES = (
     "distance_mae", "distance_mae_voxels", "normal_deg", "albedo_l1", "albedo_psnr",
@@ -63,6 +63,12 @@ HOLE_MIN_NEIGHBOURS = 5
 #: the render's hole pass (:func:`nif_cl.evaluation.render.render`): an isolated miss is
 #: traced again deciding at this ``p(hit)``
 DEFAULT_HOLE_THRESHOLD = 0.05
+#: the hole pass's depth-guided stage: an isolated miss left after the threshold passes is
+#: traced once more only across its hit neighbours' depths (± ``HOLE_DEPTH_MARGIN_VOXELS``),
+#: deciding at this ``p(hit)``, when those depths span less than ``HOLE_DEPTH_SPREAD_VOXELS``
+DEFAULT_HOLE_DEPTH_THRESHOLD = 1e-3
+HOLE_DEPTH_SPREAD_VOXELS = 2.0
+HOLE_DEPTH_MARGIN_VOXELS = 1.0
 
 
 def isolated_holes(pred_hit, ref_hit, min_neighbours: int = HOLE_MIN_NEIGHBOURS) -> np.ndarray:
@@ -90,6 +96,33 @@ def isolated_misses(hit, min_neighbours: int = HOLE_MIN_NEIGHBOURS) -> np.ndarra
     count = sum(pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W]
                 for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx)
     return ~h & (count >= int(min_neighbours))
+
+
+def neighbour_depths(hit, t, ys, xs):
+    """``(lo, hi)``: the least and greatest depth ``t`` (``(H, W)``) of the hit pixels among the
+    8 neighbours of each pixel ``(ys[i], xs[i])`` of the hit mask ``hit``; ``inf`` / ``-inf``
+    for a pixel with no hit neighbour (pixels outside the image count as misses)."""
+    h = np.asarray(hit, dtype=bool)
+    tt = np.asarray(t, dtype=np.float64)
+    if h.ndim != 2 or tt.shape != h.shape:
+        raise ValueError(f"hit and t must be 2-D images of one shape, got {h.shape} and "
+                         f"{tt.shape}")
+    ys, xs = np.asarray(ys, np.int64), np.asarray(xs, np.int64)
+    H, W = h.shape
+    lo = np.full(ys.shape, np.inf)
+    hi = np.full(ys.shape, -np.inf)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if not (dy or dx):
+                continue
+            yy, xx = ys + dy, xs + dx
+            ok = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+            yy, xx = np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)
+            ok &= h[yy, xx]
+            v = tt[yy, xx]
+            lo = np.where(ok, np.minimum(lo, v), lo)
+            hi = np.where(ok, np.maximum(hi, v), hi)
+    return lo, hi
 
 
 def image_metrics(pred_hit, ref_hit, pred_normal=None, ref_normal=None, pred_t=None,

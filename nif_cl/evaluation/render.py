@@ -84,6 +84,8 @@ RENDER_TILE_PIXELS = 1 << 18
 
 #: the hole pass's threshold: an isolated miss is traced again deciding at this ``p(hit)``
 DEFAULT_HOLE_THRESHOLD = metrics.DEFAULT_HOLE_THRESHOLD
+#: the depth-guided stage's threshold (see :func:`render`)
+DEFAULT_HOLE_DEPTH_THRESHOLD = metrics.DEFAULT_HOLE_DEPTH_THRESHOLD
 #: at most this many hole passes (a filled pixel can make a neighbouring miss isolated)
 HOLE_PASSES = 3
 
@@ -102,8 +104,41 @@ def _store(img: Image, where, q, shape) -> np.ndarray:
     return hit
 
 
+def _threshold_arg(name, value, model):
+    """``"auto"`` → the module default for a :class:`~nif_cl.model.Model` (``None`` for other
+    models); ``None`` or a number in ``(0, 1)`` as given; anything else ``ValueError``."""
+    if isinstance(value, str) and value == "auto":
+        from ..model.model import Model
+        return None if not isinstance(model, Model) else (
+            DEFAULT_HOLE_THRESHOLD if name == "hole_threshold" else DEFAULT_HOLE_DEPTH_THRESHOLD)
+    if value is not None and (
+            isinstance(value, (bool, np.bool_, str)) or
+            not isinstance(value, (int, float, np.integer, np.floating)) or
+            not 0.0 < float(value) < 1.0):
+        raise ValueError(f"{name} must be 'auto', None or a number in (0, 1), got {value!r}")
+    return None if value is None else float(value)
+
+
+def _retrace(img, model, camera, theta, ys, xs, rows, kw, tmin=None, tmax=None):
+    """Trace the pixels ``(ys, xs)`` again (``kw``: ``model.trace``'s keywords; per-pixel
+    ``tmin`` / ``tmax`` arrays or ``None``), tile by tile as the first pass made their rays,
+    and store the answers; their new hits are marked in ``img.filled``."""
+    h, w = camera.height, camera.width
+    for r0 in range(0, h, rows):
+        sel = (ys >= r0) & (ys < r0 + rows)
+        if not sel.any():
+            continue
+        r1 = min(h, r0 + rows)
+        o, d = camera.rays(rows=(r0, r1))
+        k = (ys[sel] - r0) * w + xs[sel]
+        extra = {} if tmin is None else {"tmin": tmin[sel], "tmax": tmax[sel]}
+        q = model.trace(o[k], d[k], theta, **{**kw, **extra})
+        px = (ys[sel], xs[sel])
+        img.filled[px] = _store(img, px, q, shape=(len(k),))
+
+
 def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
-           hole_threshold="auto", **kw) -> Image:
+           hole_threshold="auto", hole_depth_threshold="auto", **kw) -> Image:
     """Render the neural model at pose ``theta`` (one pose; no retraining).
 
     Streamed in tiles of whole rows, about ``tile_pixels`` pixels each: only the image
@@ -121,19 +156,28 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
     ``None``: no hole pass, every pixel exactly ``model.trace`` of its ray; a number in
     ``(0, 1)``: that threshold (``model.trace`` must take ``hit_threshold=``; a
     ``hit_threshold`` in ``kw`` is the first pass's).
-    ``Image.filled`` marks the pixels the pass turned into hits."""
+
+    **Depth-guided stage** (``hole_depth_threshold``, after the threshold passes; only with
+    a hole pass): an isolated miss whose hit neighbours' depths span less than
+    ``metrics.HOLE_DEPTH_SPREAD_VOXELS`` (2) voxels (``1 / model.resolution``: one smooth
+    surface around it, not a gap between two) is traced once more over just those depths
+    ± ``metrics.HOLE_DEPTH_MARGIN_VOXELS`` (1) voxel (``tmin`` / ``tmax``; the traversal
+    starts there) deciding at ``p(hit) > hole_depth_threshold``: the interval is the prior
+    that so low a threshold needs.  ``"auto"``: :data:`DEFAULT_HOLE_DEPTH_THRESHOLD` (0.001)
+    for a Model; ``None``: no such stage.  ``model`` must have ``resolution`` and take
+    ``tmin=`` / ``tmax=`` arrays.
+    ``Image.filled`` marks the pixels either turned into hits."""
     if isinstance(tile_pixels, bool) or not isinstance(tile_pixels, (int, np.integer)) or \
             tile_pixels < 1:
         raise ValueError(f"tile_pixels must be a positive integer, got {tile_pixels!r}")
-    if isinstance(hole_threshold, str) and hole_threshold == "auto":
-        from ..model.model import Model
-        hole_threshold = DEFAULT_HOLE_THRESHOLD if isinstance(model, Model) else None
-    elif hole_threshold is not None and (
-            isinstance(hole_threshold, (bool, np.bool_, str)) or
-            not isinstance(hole_threshold, (int, float, np.integer, np.floating)) or
-            not 0.0 < float(hole_threshold) < 1.0):
-        raise ValueError(f"hole_threshold must be 'auto', None or a number in (0, 1), got "
-                         f"{hole_threshold!r}")
+    hole_threshold = _threshold_arg("hole_threshold", hole_threshold, model)
+    hole_depth_threshold = _threshold_arg("hole_depth_threshold", hole_depth_threshold, model)
+    if hole_threshold is not None and hole_depth_threshold is not None:
+        res = getattr(model, "resolution", None)
+        if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 1:
+            raise ValueError("hole_depth_threshold needs a model with an integer "
+                             f"`resolution` (its voxel size), got {res!r}; pass "
+                             "hole_depth_threshold=None")
     h, w = camera.height, camera.width
     img = Image(hit=np.zeros((h, w), bool), t=np.full((h, w), np.inf),
                 normal=np.zeros((h, w, 3)), albedo=np.zeros((h, w, 3)),
@@ -152,16 +196,28 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
             break
         tried |= todo
         ys, xs = np.nonzero(todo)
-        for r0 in range(0, h, rows):      # the same tiles: rays of whole rows, then picked
-            sel = (ys >= r0) & (ys < r0 + rows)
-            if not sel.any():
-                continue
-            r1 = min(h, r0 + rows)
-            o, d = camera.rays(rows=(r0, r1))
-            k = (ys[sel] - r0) * w + xs[sel]
-            q = model.trace(o[k], d[k], theta, **{**kw, "hit_threshold": float(hole_threshold)})
-            px = (ys[sel], xs[sel])
-            img.filled[px] = _store(img, px, q, shape=(len(k),))
+        _retrace(img, model, camera, theta, ys, xs, rows,
+                 {**kw, "hit_threshold": hole_threshold})
+    if hole_depth_threshold is None:
+        return img
+    voxel = 1.0 / int(model.resolution)
+    tried[:] = False
+    for _ in range(HOLE_PASSES):
+        todo = metrics.isolated_misses(img.hit) & ~tried
+        ys, xs = np.nonzero(todo)
+        lo, hi = metrics.neighbour_depths(img.hit, img.t, ys, xs)
+        ok = (hi - lo) < metrics.HOLE_DEPTH_SPREAD_VOXELS * voxel
+        if not ok.any():
+            break
+        ys, xs, lo, hi = ys[ok], xs[ok], lo[ok], hi[ok]
+        tried[ys, xs] = True
+        m = metrics.HOLE_DEPTH_MARGIN_VOXELS * voxel
+        # within the caller's (scalar) interval, if one was given for the whole image
+        t0 = np.maximum(lo - m, float(kw.get("tmin", 0.0)))
+        t1 = np.minimum(hi + m, float(kw.get("tmax", np.inf)))
+        rest = {k: v for k, v in kw.items() if k not in ("tmin", "tmax")}
+        _retrace(img, model, camera, theta, ys, xs, rows,
+                 {**rest, "hit_threshold": hole_depth_threshold}, tmin=t0, tmax=t1)
     return img
 
 
@@ -226,15 +282,15 @@ def write_comparison(pred: Image, ref: Image, directory, stem: str, voxel_size: 
 
 def render_animation(model, camera: Camera, keyframes, frames: int, directory, deformation=None,
                      mesh=None, stem="frame", channel="normal", queue=None,
-                     hole_threshold="auto") -> dict:
+                     hole_threshold="auto", hole_depth_threshold="auto") -> dict:
     """Render a keyframed pose sequence with one model (no retraining).
 
     Poses are ``deformation.interpolate(keyframes, t)`` at ``frames`` uniform times in
     [0, 1] (``deformation`` defaults to ``model.deformation``). Writes numbered EXR/PNG
     frames ``<stem>_0000.exr`` …, and, when ``mesh`` is given, the exact reference beside
     each frame (``<stem>_ref_0000…``) and a side-by-side animated GIF preview
-    ``<stem>.gif`` of ``channel`` (prediction | reference).  ``hole_threshold``: as in
-    :func:`render`.
+    ``<stem>.gif`` of ``channel`` (prediction | reference).  ``hole_threshold``,
+    ``hole_depth_threshold``: as in :func:`render`.
     """
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
@@ -245,7 +301,8 @@ def render_animation(model, camera: Camera, keyframes, frames: int, directory, d
     strips = []
     files = []
     for i, theta in enumerate(np.atleast_2d(poses)):
-        img = render(model, camera, theta, hole_threshold=hole_threshold)
+        img = render(model, camera, theta, hole_threshold=hole_threshold,
+                     hole_depth_threshold=hole_depth_threshold)
         files += img.write(d, f"{stem}_{i:04d}")
         tiles = [img.previews()[channel]]
         if mesh is not None:
