@@ -2,8 +2,10 @@
 
 For each trained model (``--model path.nif --mesh name``, repeatable) and each of
 ``--poses`` held-out poses (seeded), the model is rendered at ``--size``² once without the
-pass (``hole_threshold=None``) and once per threshold of ``--thresholds``; every image is
-compared with the exact deformed mesh's (:func:`render_reference`):
+pass (``hole_threshold=None``), once per threshold of ``--thresholds`` (without the
+depth-guided stage) and once per ``--depth-thresholds`` entry (the threshold passes at
+``--depth-after``, then the depth-guided stage at that threshold: ``hole_depth_threshold``);
+every image is compared with the exact deformed mesh's (:func:`render_reference`):
 
 * isolated holes per million reference-hit pixels (``metrics.isolated_holes``: the
   issue's speckle metric), false-hit and false-miss pixels;
@@ -37,9 +39,10 @@ def angles(a, b):
     return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), (a * b).sum(-1)))
 
 
-def measure(model, cam, theta, ref, thr):
+def measure(model, cam, theta, ref, key):
+    thr, dthr = key
     t0 = time.perf_counter()
-    img = render.render(model, cam, theta, hole_threshold=thr)
+    img = render.render(model, cam, theta, hole_threshold=thr, hole_depth_threshold=dthr)
     wall = time.perf_counter() - t0
     f = img.filled
     good = f & ref.hit
@@ -61,7 +64,12 @@ def main(argv=None):
                     help="the mesh each --model was trained on (a bundled name or a path)")
     ap.add_argument("--poses", type=int, default=4)
     ap.add_argument("--size", type=int, default=384)
-    ap.add_argument("--thresholds", default="0.2,0.1,0.05,0.02")
+    ap.add_argument("--thresholds", default="0.2,0.1,0.05,0.02",
+                    help="hole thresholds, each without the depth-guided stage")
+    ap.add_argument("--depth-thresholds", default="",
+                    help="depth-guided stage thresholds (render's hole_depth_threshold), each "
+                         "after the threshold passes at --depth-after")
+    ap.add_argument("--depth-after", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--parity", action="store_true",
                     help="turn the run-parity rule on (table_deformed does for recipes v3+)")
@@ -70,6 +78,7 @@ def main(argv=None):
     if len(args.model) != len(args.mesh):
         raise SystemExit("give one --mesh per --model")
     thresholds = [float(x) for x in args.thresholds.split(",") if x.strip()]
+    depth_thresholds = [float(x) for x in args.depth_thresholds.split(",") if x.strip()]
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     q = runtime.default_queue()
@@ -83,7 +92,8 @@ def main(argv=None):
         rest_mesh, _ = ev.prepare_mesh(model)
         poses, _ = ev.sample_poses(fam, args.poses, np.random.default_rng(args.seed),
                                    voxels=model.voxels)
-        keys = [None] + thresholds
+        keys = [(None, None)] + [(k, None) for k in thresholds] + \
+            [(args.depth_after, k) for k in depth_thresholds]
         acc = {k: {"isolated_holes": 0, "false_hits": 0, "false_misses": 0, "filled": 0,
                    "filled_false_hits": 0, "filled_distance_voxels": [],
                    "filled_normal_deg": [], "wall_s": 0.0} for k in keys}
@@ -92,8 +102,8 @@ def main(argv=None):
             cam = camera_for(model.voxels, fam, np.stack([th]), args.size)
             ref = render.render_reference(rest_mesh, fam, th, cam, queue=q)
             n_ref += int(ref.hit.sum())
-            for k in thresholds:             # warm-up: each threshold's engine is built
-                model.occluded(*[a[:64] for a in cam.rays(rows=(0, 1))], th,
+            for k in thresholds + depth_thresholds + [args.depth_after]:   # warm-up: each
+                model.occluded(*[a[:64] for a in cam.rays(rows=(0, 1))], th,   # engine built
                                hit_threshold=k)
             for k in keys:
                 _, m = measure(model, cam, th, ref, k)
@@ -105,11 +115,13 @@ def main(argv=None):
             dist, ang = np.asarray(a.pop("filled_distance_voxels")), \
                 np.asarray(a.pop("filled_normal_deg"))
             a.update(isolated_holes_per_million=1e6 * a["isolated_holes"] / max(n_ref, 1),
+                     false_hits_per_million=1e6 * a["false_hits"] / max(n_ref, 1),
                      filled_distance_voxels_median=float(np.median(dist)) if dist.size
                      else None,
                      filled_normal_deg_median=float(np.median(ang)) if ang.size else None,
-                     time_ratio_vs_plain=a["wall_s"] / acc[None]["wall_s"])
-            rows["none" if k is None else f"{k:g}"] = a
+                     time_ratio_vs_plain=a["wall_s"] / acc[(None, None)]["wall_s"])
+            name = "none" if k[0] is None else f"{k[0]:g}"
+            rows[name if k[1] is None else f"{name}+depth{k[1]:g}"] = a
         entry = {"model": str(path), "mesh": mesh, "poses": np.asarray(poses).tolist(),
                  "n_ref_hit_pixels": n_ref, "thresholds": rows}
         results["models"].append(entry)

@@ -69,7 +69,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import (RESULTS, device_header, load_or_train, make_family,  # noqa: E402
+from common import (RESULTS, dataset_config, device_header, load_or_train, make_family,  # noqa: E402
                     markdown_table, pick, pyplot, save_figure, with_parity_rule, write_json)
 
 from nif_cl import data, runtime  # noqa: E402
@@ -125,6 +125,12 @@ def parse_args(argv=None):
                    help="with --midpoints: the hard section's proposed models are preset "
                         "version 6 (a separate albedo field, float16 tables, the distance "
                         "prior, the normal task's priority 2); the baselines stay version 2's")
+    p.add_argument("--quickstart-recipe", action="store_true",
+                   help="the hard section's models are trained with the quickstart's recipe "
+                        "(cosine learning-rate decay; 45 %% outside, 35 %% secondary, 20 %% "
+                        "interior rays), as bench/table_deformed.py recipes v4+: with "
+                        "--midpoints --version6 the teapot and bunny models are recipe v9's "
+                        "cache entries")
     p.add_argument("--out", default=None)
     for k, v in FULL.items():
         p.add_argument("--" + k.replace("_", "-"), type=type(v), default=None)
@@ -140,6 +146,7 @@ def parse_args(argv=None):
     if a.version6 and (not a.midpoints or a.version3):
         p.error("--version6 needs --midpoints and not --version3")
     cfg["version6"] = bool(a.version6)
+    cfg["quickstart_recipe"] = bool(a.quickstart_recipe)
     cfg["sections"] = [s for s in a.sections.split(",") if s]
     bad = sorted(set(cfg["sections"]) - set(SECTIONS) - set(EXTRA_SECTIONS))
     if bad:
@@ -473,6 +480,20 @@ def section_hard(cfg, q):
         out["settings"]["version3"] = True
     if cfg.get("version6"):
         out["settings"]["version6"] = True
+    sheet_set = dict(resolution=cfg["resolution"], steps=cfg["sheet_steps"],
+                     batch=cfg["sheet_batch"], seed=cfg["seed"])
+    if cfg.get("midpoints"):
+        sheet_set["midpoints"] = True
+    if cfg.get("quickstart_recipe"):
+        # the same settings (so the same cache keys) as bench/table_deformed.py v4+
+        from nif_cl.training.dataset import DatasetConfig
+
+        recipe = dict(lr_schedule="cosine", dataset=DatasetConfig(**{
+            **dataset_config().to_dict(), "outside_fraction": 0.45,
+            "secondary_fraction": 0.35, "interior_fraction": 0.2}))
+        settings.update(recipe)
+        sheet_set.update(recipe)
+        out["settings"]["quickstart_recipe"] = True
 
     def v2(model):
         """--midpoints: preset version 2, so the parity rule too (query time, K = 1)."""
@@ -500,10 +521,6 @@ def section_hard(cfg, q):
 
     # thin sheet: own models (the twist of the sheet)
     sheet = plane_mesh()
-    sheet_set = dict(resolution=cfg["resolution"], steps=cfg["sheet_steps"],
-                     batch=cfg["sheet_batch"], seed=cfg["seed"])
-    if cfg.get("midpoints"):
-        sheet_set["midpoints"] = True
     for pname in [p for p in cfg["presets"] if p != "lsnif-static"]:
         model, summ = load_or_train(sheet, "sheet", "twist", pname, queue=q,
                                     use_cache=cfg["cache"], **sheet_set, **v3(pname))

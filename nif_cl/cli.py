@@ -651,7 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--hole-depth-threshold", default=str(DEFAULT_HOLE_DEPTH_THRESHOLD),
                    metavar="P|none",
                    help="the hole pass's depth-guided stage: an isolated miss left whose hit "
-                   "neighbours lie within 2 voxels of depth is traced once more over those "
+                   "neighbours lie within 1 voxel of depth is traced once more over those "
                    "depths (+- 1 voxel) deciding at p(hit) > P (default: %(default)s); "
                    "'none': no such stage")
     r.set_defaults(func=_cmd_render)

@@ -92,6 +92,24 @@ def test_isolated_holes_against_brute_force():
                                           _holes_brute(ph, rh, k))
 
 
+def test_neighbour_depths_against_brute_force():
+    """metrics.neighbour_depths: the least / greatest depth of the hit pixels among the 8
+    neighbours (out-of-image neighbours ignored; +-inf where none hits), every pixel of
+    random masks including the borders."""
+    rng = np.random.default_rng(37)
+    for p in (0.2, 0.6, 0.95):
+        hit = rng.random((11, 13)) < p
+        t = np.where(hit, rng.uniform(1.0, 3.0, hit.shape), np.inf)
+        ys, xs = np.nonzero(np.ones_like(hit))
+        lo, hi = metrics.neighbour_depths(hit, t, ys, xs)
+        for i, (y, x) in enumerate(zip(ys, xs)):
+            v = [t[y + dy, x + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+                 if (dy or dx) and 0 <= y + dy < 11 and 0 <= x + dx < 13 and hit[y + dy, x + dx]]
+            assert lo[i] == (min(v) if v else np.inf) and hi[i] == (max(v) if v else -np.inf)
+    with pytest.raises(ValueError, match="one shape"):
+        metrics.neighbour_depths(hit, t[:5], [0], [0])
+
+
 def test_image_metrics_counts_a_speckle_not_an_edge():
     ref = np.zeros((9, 9), bool)
     ref[2:7, 2:7] = True

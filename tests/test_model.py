@@ -505,7 +505,7 @@ def test_render_hole_pass_on_a_model(model, saved):
     assert (full.hit == (auto.hit | g)).all()
     for k in ("hit", "t", "normal", "albedo", "material"):
         assert np.array_equal(getattr(full, k)[~g], getattr(auto, k)[~g]), k
-    # (the stage adds a few pixels on this 40-step model: 4 of the 6 misses left isolated)
+    # (the stage adds a few pixels on this 40-step model, so the checks below are not vacuous)
     assert g.any()
     ys, xs = np.nonzero(g)
     # each added pixel whose neighbours the stage saw as they are in ``auto`` (no other

@@ -206,11 +206,12 @@ def test_hole_pass_depth_guided_stage():
     p = np.full((41, 41), 0.9)
     off = np.zeros((41, 41))
     p[20, 20] = 0.01                      # below 0.05, above 0.001: the depth stage's
-    p[12, 26] = 0.0005                    # below both: stays a miss
+    p[17, 23] = 0.0005                    # below both: stays a miss
     p[28, 20] = 0.01                      # its neighbours above lie 0.2 deeper: a "gap"
     off[27, 19:22] = 0.2
-    p[14, 14] = 0.01                      # its own surface 0.3 behind its neighbours'
-    off[14, 14] = 0.3
+    p[23, 17] = 0.01                      # its own surface 0.3 behind its neighbours'
+    off[23, 17] = 0.3
+    p[12, 26] = 0.01                      # near the limb: its neighbours span > 1 voxel
     args = (cam, np.array([1.0]))
     m = DepthSphere(cam, p, off)
     without = render.render(m, *args, hole_threshold=0.05, hole_depth_threshold=None)
@@ -223,12 +224,13 @@ def test_hole_pass_depth_guided_stage():
     want = without.filled.copy()
     want[20, 20] = True
     assert np.array_equal(img.filled, want)
-    assert not img.hit[12, 26] and not img.hit[28, 20] and not img.hit[14, 14]
+    assert not img.hit[17, 23] and not img.hit[28, 20] and not img.hit[23, 17]
+    assert not img.hit[12, 26]
     # the stage's call: one threshold, the pixels with a tight neighbourhood, their intervals
     assert [thr for _, thr in m.calls] == [None, 0.05, 0.001]
     idx, t0, t1 = m.intervals[2]
     px = lambda y, x: y * 41 + x  # noqa: E731
-    assert set(idx.tolist()) == {px(20, 20), px(12, 26), px(14, 14)}
+    assert set(idx.tolist()) == {px(20, 20), px(17, 23), px(23, 17)}
     nb = [(y, x) for y in (19, 20, 21) for x in (19, 20, 21) if (y, x) != (20, 20)]
     depths = np.array([img.t[y, x] for y, x in nb])
     i = int(np.nonzero(idx == px(20, 20))[0][0])

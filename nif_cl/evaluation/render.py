@@ -159,7 +159,7 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
 
     **Depth-guided stage** (``hole_depth_threshold``, after the threshold passes; only with
     a hole pass): an isolated miss whose hit neighbours' depths span less than
-    ``metrics.HOLE_DEPTH_SPREAD_VOXELS`` (2) voxels (``1 / model.resolution``: one smooth
+    ``metrics.HOLE_DEPTH_SPREAD_VOXELS`` (1) voxel (``1 / model.resolution``: one smooth
     surface around it, not a gap between two) is traced once more over just those depths
     ± ``metrics.HOLE_DEPTH_MARGIN_VOXELS`` (1) voxel (``tmin`` / ``tmax``; the traversal
     starts there) deciding at ``p(hit) > hole_depth_threshold``: the interval is the prior
