@@ -31,8 +31,11 @@ from nif_cl.training.dataset import DatasetConfig  # noqa: E402
 from nif_cl.training.trainer import TrainConfig, train  # noqa: E402
 
 
-def robot_part():
-    """The 17-part mesh (``nif_cl.Mesh``, 17 materials named after the parts)."""
+def robot_part(max_edge=None):
+    """The 17-part mesh (``nif_cl.Mesh``, 17 materials named after the parts).  ``max_edge``
+    (part units; the part is 1.7 tall): every part subdivided until no edge is longer
+    (``trimesh.Trimesh.subdivide_to_size``; ``None``: the primitives as built, 1100
+    triangles)."""
     import trimesh
 
     from nif_cl.geometry.mesh import load_mesh
@@ -74,6 +77,10 @@ def robot_part():
     rng = np.random.default_rng(17)
     scene = trimesh.Scene()
     for name, m in parts:
+        if max_edge is not None:
+            v, f = trimesh.remesh.subdivide_to_size(m.vertices, m.faces, float(max_edge),
+                                                    max_iter=20)
+            m = trimesh.Trimesh(v, f, process=False)
         rgb = rng.uniform(0.15, 0.95, 3)
         m.visual.vertex_colors = np.append(np.round(rgb * 255), 255).astype(np.uint8)
         scene.add_geometry(m, geom_name=name)
@@ -92,11 +99,14 @@ def main(argv=None):
     ap.add_argument("--priority", action="append", default=[], metavar="TASK=P",
                     help="a task priority on top of the preset's (FieldConfig.with_task_priority), "
                          "e.g. material=3; repeatable; the row is named after it")
+    ap.add_argument("--max-edge", type=float, default=None,
+                    help="subdivide every part until no edge is longer (part units, 1.7 tall; "
+                         "default: the 1100-triangle primitives)")
     ap.add_argument("--out", default=str(HERE / "results" / "multi_material.json"))
     args = ap.parse_args(argv)
     q = runtime.default_queue()
     dev, cpu = print_device(q)
-    mesh = robot_part()
+    mesh = robot_part(args.max_edge)
     fam = make_family(args.deformation)
     print(f"robot part: {mesh.n_faces} triangles, {mesh.n_materials} materials", flush=True)
     out = {"settings": vars(args), "device": dev, "cpu": cpu, "n_faces": int(mesh.n_faces),

@@ -509,7 +509,7 @@ def test_render_hole_pass_on_a_model(model, saved):
     assert g.any()
     ys, xs = np.nonzero(g)
     # each added pixel whose neighbours the stage saw as they are in ``auto`` (no other
-    # added pixel beside it): its ray over the neighbours' depths +- 1 voxel at 0.001
+    # added pixel beside it): its ray over the neighbours' depths +- 1 voxel at DEFAULT_HOLE_DEPTH_THRESHOLD
     lone = np.array([g[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].sum() == 1
                      for y, x in zip(ys, xs)])
     ys, xs = ys[lone], xs[lone]

@@ -66,7 +66,7 @@ DEFAULT_HOLE_THRESHOLD = 0.05
 #: the hole pass's depth-guided stage: an isolated miss left after the threshold passes is
 #: traced once more only across its hit neighbours' depths (± ``HOLE_DEPTH_MARGIN_VOXELS``),
 #: deciding at this ``p(hit)``, when those depths span less than ``HOLE_DEPTH_SPREAD_VOXELS``
-DEFAULT_HOLE_DEPTH_THRESHOLD = 1e-3
+DEFAULT_HOLE_DEPTH_THRESHOLD = 0.01
 HOLE_DEPTH_SPREAD_VOXELS = 1.0
 HOLE_DEPTH_MARGIN_VOXELS = 1.0
 

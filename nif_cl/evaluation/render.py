@@ -163,7 +163,7 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
     surface around it, not a gap between two) is traced once more over just those depths
     ± ``metrics.HOLE_DEPTH_MARGIN_VOXELS`` (1) voxel (``tmin`` / ``tmax``; the traversal
     starts there) deciding at ``p(hit) > hole_depth_threshold``: the interval is the prior
-    that so low a threshold needs.  ``"auto"``: :data:`DEFAULT_HOLE_DEPTH_THRESHOLD` (0.001)
+    that so low a threshold needs.  ``"auto"``: :data:`DEFAULT_HOLE_DEPTH_THRESHOLD` (0.01)
     for a Model; ``None``: no such stage.  ``model`` must have ``resolution`` and take
     ``tmin=`` / ``tmax=`` arrays.
     ``Image.filled`` marks the pixels either turned into hits."""
