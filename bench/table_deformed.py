@@ -52,7 +52,8 @@ from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.model.config import (ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,  # noqa: E402
                               DEFAULT_ALBEDO_FIELD)
 from nif_cl.model.model import PRESETS  # noqa: E402
-from nif_cl.evaluation.render import DEFAULT_HOLE_THRESHOLD, render, render_reference  # noqa: E402
+from nif_cl.evaluation.render import (DEFAULT_HOLE_DEPTH_THRESHOLD,  # noqa: E402
+                                      DEFAULT_HOLE_THRESHOLD, render, render_reference)
 
 FULL = dict(resolution=32, steps=1000, batch=8192, poses=6, rays=4096, size=160,
             cases="twist:bunny,bend:dragon,skinning:teapot")
@@ -257,6 +258,7 @@ def main(argv=None) -> int:
                   "proposed_normal_priority": 2.0 if cfg["recipe"] in ("v9", "v10") else 1.0,
                   "proposed_occlusion_priority": 2.0 if cfg["recipe"] == "v10" else 1.0,
                   "hole_threshold_of_triptychs": DEFAULT_HOLE_THRESHOLD,
+                  "hole_depth_threshold_of_triptychs": DEFAULT_HOLE_DEPTH_THRESHOLD,
                   "poses": int(cfg["poses"]), "rays": int(cfg["rays"]),
                   "presets": cfg["presets"], "ray_mix": list(ev.DEFAULT_RAY_MIX),
                   "paper_config": {"R": R, "L": 2, "N0": 64, "Fdim": 3,

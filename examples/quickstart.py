@@ -47,7 +47,7 @@ def parse_args(argv=None):
     p.add_argument("--eval-poses", type=int, default=None, help="held-out poses (quick: 2)")
     p.add_argument("--eval-rays", type=int, default=None, help="rays per pose (quick: 1000)")
     p.add_argument("--size", type=int, default=None, help="image width=height (quick: 48)")
-    p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4, 5, 6),
+    p.add_argument("--preset-version", type=int, default=None, choices=(1, 2, 3, 4, 5, 6, 7),
                    help="the proposed preset's version (default 6, quick: 1); 3: version 2 "
                         "with the albedo task's priority raised; 4: version 2 with a separate "
                         "albedo field (1.49x the bytes); 5: version 4 with float16 hash "
@@ -127,9 +127,11 @@ def main(argv=None) -> int:
     # (EncodingConfig.table_dtype: 2455 -> 1276 KB, the same metrics to 3 digits); version 6
     # adds the distance prior (FieldConfig.prior_resolution: the rest mesh's signed distance
     # on a 33^3 grid as an input, +144 KB) and weighs the normal task twice: on the paper's
-    # three meshes normal error 5.1-6.1 -> 3.6-5.0 deg, distance 0.11-0.15 -> 0.08-0.15 voxel
+    # three meshes normal error 5.1-6.1 -> 3.6-5.0 deg, distance 0.11-0.15 -> 0.08-0.15 voxel;
+    # version 7 decides a window at p(hit) > 0.3 (ModelConfig.hit_threshold, query time only:
+    # the threshold of best hit accuracy on validation poses; false misses about a third fewer)
     version = args.preset_version if args.preset_version is not None else \
-        (1 if args.quick else 6)
+        (1 if args.quick else 7)
     mcfg = preset("proposed", version=version, resolution=R)
     model = Model(mesh, deformation, mcfg, queue=q, seed=args.seed)
     t_build = time.perf_counter() - t0

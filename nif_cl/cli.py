@@ -33,7 +33,7 @@ import numpy as np
 
 #: ``train --preset-version`` choices: nif_cl.model.config.PRESET_VERSIONS (spelled out so
 #: that building the parser imports no OpenCL; tests/test_cli.py checks they agree)
-CLI_PRESET_VERSIONS = (1, 2, 3, 4, 5, 6)
+CLI_PRESET_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 
 # CLI deformation names -> nif_cl.geometry.deform.FAMILIES keys (the family names are accepted too)
 DEFORMATION_ALIASES = {

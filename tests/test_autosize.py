@@ -149,7 +149,7 @@ def test_config_nbytes_matches_model():
     m2 = Model(mesh, deform.Twist(), v2, normalize=False, _voxels=vox, _transform=tf)
     assert A.config_nbytes(v2, mesh.n_materials) == m2.nbytes > A.config_nbytes(v1, mesh.n_materials)
     with pytest.raises(ValueError, match="unknown preset version"):
-        A.knobs_to_config(k, vox, preset_version=7)
+        A.knobs_to_config(k, vox, preset_version=8)
     # version 4's separate albedo field is not searched: refused, and its bytes (when a
     # config has one) are counted
     with pytest.raises(ValueError, match="albedo field is not searched"):

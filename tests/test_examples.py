@@ -38,24 +38,25 @@ def test_example_runs_quick(script, tmp_path):
         f"{script.name} did not write {out}; stdout:\n{proc.stdout[-2000:]}")
 
 
-def test_quickstart_preset_version_6(tmp_path):
-    """The quickstart's quick run with ``--preset-version 6`` (the full run's default: the
-    separate albedo field, float16 hash tables, the distance prior) trains, renders,
-    evaluates and saves a model whose file brings both fields back with half tables and the
-    prior grid as it was built."""
+def test_quickstart_preset_version_7(tmp_path):
+    """The quickstart's quick run with ``--preset-version 7`` (the full run's default: the
+    separate albedo field, float16 hash tables, the distance prior, the hit threshold 0.3)
+    trains, renders, evaluates and saves a model whose file brings both fields back with
+    half tables, the prior grid as it was built and the threshold."""
     out = tmp_path / "qs"
     env = dict(os.environ)
     rest = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + rest)
     env["MPLBACKEND"] = "Agg"
     proc = subprocess.run([sys.executable, str(ROOT / "examples" / "quickstart.py"), "--quick",
-                           "--preset-version", "6", "--out", str(out)], cwd=tmp_path, env=env,
+                           "--preset-version", "7", "--out", str(out)], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=TIMEOUT_S)
     assert proc.returncode == 0, f"stdout:\n{proc.stdout[-2000:]}\nstderr:\n{proc.stderr[-3000:]}"
     from nif_cl.model.model import Model
 
     m = Model.load(out / "model.nif")
     assert m.albedo_field is not None and m.config.field.midpoints
+    assert m.config.hit_threshold == 0.3
     assert m.field.table_dtype == "float16" and m.albedo_field.table_dtype == "float16"
     from nif_cl import data
     from nif_cl.geometry.distance_prior import prior_values

@@ -183,6 +183,23 @@ def test_preset_version_6_bytes():
         A.knobs_to_config(A.DEFAULT_START, None, preset_version=6)
 
 
+def test_preset_version_7_is_version_6_deciding_at_0_3():
+    """Version 7 is version 6 with ModelConfig.hit_threshold = HIT_THRESHOLD_V7 for
+    ``proposed`` (everything else, so the training, equal); the baselines stay as they are;
+    an explicit hit_threshold override wins; autosize refuses it as it does version 6."""
+    from nif_cl.model.config import HIT_THRESHOLD_V7
+    from nif_cl.training import autosize as A
+
+    v6, v7 = preset("proposed", 6, resolution=16), preset("proposed", 7, resolution=16)
+    assert v6.hit_threshold == 0.5 and v7.hit_threshold == HIT_THRESHOLD_V7 == 0.3
+    assert dataclasses.replace(v7, hit_threshold=0.5) == v6
+    for name in ("deformed-baseline", "lsnif-static"):
+        assert preset(name, 7, resolution=16) == preset(name, 6, resolution=16)
+    assert preset("proposed", 7, resolution=16, hit_threshold=0.4).hit_threshold == 0.4
+    with pytest.raises(ValueError, match="hit_threshold"):
+        A.knobs_to_config(A.DEFAULT_START, None, preset_version=7)
+
+
 def test_model_with_prior_round_trip(tmp_path):
     """A model with the prior fills it from its rest mesh, counts its bytes, trains without
     changing it, and its file restores it (a loaded model, which has no mesh, answers

@@ -202,8 +202,17 @@ class ModelConfig(Config):
 #: baselines stay version 2); 6 version 5 with the distance prior in ``proposed``'s main
 #: field (``FieldConfig.prior_resolution`` = the voxel resolution: the rest mesh's clamped
 #: signed distance as one more input per encoded point) and the normal task's priority
-#: :data:`NORMAL_PRIORITY_V6`; the baselines stay version 2
-PRESET_VERSIONS = (1, 2, 3, 4, 5, 6)
+#: :data:`NORMAL_PRIORITY_V6`; the baselines stay version 2; 7 version 6 deciding a window
+#: at ``p(hit) >`` :data:`HIT_THRESHOLD_V7` (``ModelConfig.hit_threshold``: query time only,
+#: the training is version 6's bit for bit; ``proposed`` only)
+PRESET_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
+
+#: the hit threshold of preset version 7: the threshold of best hit accuracy against the
+#: linearized ground truth on validation poses (bench/threshold_sweep.py --seed 1 --against
+#: linearized: 0.3 on all four version-6 models measured, bunny / dragon / teapot / default
+#: scene), and against the exact mesh on the held-out poses it lowers false misses by a
+#: third at equal or better hit accuracy (README "Accuracy work")
+HIT_THRESHOLD_V7 = 0.3
 
 #: the normal task's priority of preset version 6 (``LossConfig.task_priorities``;
 #: bench/table_deformed.py recipe v9 against v8, which is version 6 without it)
@@ -256,7 +265,9 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
     with the distance prior for ``proposed`` (``FieldConfig.prior_resolution`` = the
     resolution) and the normal task's priority :data:`NORMAL_PRIORITY_V6`: on the paper's
     three cases the normal error drops 5.1-6.1 deg -> 3.6-5.0 deg and the distance error
-    0.11-0.15 -> 0.08-0.15 voxel; README "Accuracy work")."""
+    0.11-0.15 -> 0.08-0.15 voxel; README "Accuracy work"); 7 version 6 with
+    ``hit_threshold`` = :data:`HIT_THRESHOLD_V7` for ``proposed`` (the same training;
+    false misses about a third fewer at equal or better hit accuracy)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     _check_version(version)
@@ -288,6 +299,8 @@ def preset(name: str, version: int = 1, **overrides) -> ModelConfig:
         R = int(overrides.get("resolution", base.resolution))
         base = dataclasses.replace(base, field=dataclasses.replace(
             base.field, prior_resolution=R).with_task_priority("normal", NORMAL_PRIORITY_V6))
+    if version >= 7 and name == "proposed":
+        base = dataclasses.replace(base, hit_threshold=HIT_THRESHOLD_V7)
     return dataclasses.replace(base, **overrides)
 
 

@@ -280,13 +280,14 @@ def knobs_to_config(knobs: Knobs, voxels=None, max_load=1.0, preset_version=1,
     from ..nn.field import FieldConfig
     from ..model.config import half_tables, preset, versioned_field
 
-    if preset_version in (4, 5, 6):
+    if preset_version in (4, 5, 6, 7):
         raise ValueError(f"autosize searches the geometry field; preset version "
                          f"{preset_version}'s separate albedo field is not searched: use "
                          "preset version 2 (version 4's main field is version 2's) and set "
                          "ModelConfig.albedo_field on the pick (version 5: also "
                          "table_dtype='float16'; version 6: also "
-                         "FieldConfig.prior_resolution)")
+                         "FieldConfig.prior_resolution; version 7: also "
+                         "ModelConfig.hit_threshold)")
 
     enc = EncodingConfig(n_frequencies=knobs.n_frequencies, n_levels=knobs.n_levels,
                          base_resolution=knobs.base_resolution,
