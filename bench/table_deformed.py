@@ -34,6 +34,7 @@ bunny/twist ones are shared with ``table_static.py``) ≈ 7 min after ``table_st
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -50,7 +51,7 @@ from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_head
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.model.config import (ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,  # noqa: E402
-                              DEFAULT_ALBEDO_FIELD)
+                              DEFAULT_ALBEDO_FIELD, HIT_THRESHOLD_V7)
 from nif_cl.model.model import PRESETS  # noqa: E402
 from nif_cl.evaluation.render import (DEFAULT_HOLE_DEPTH_THRESHOLD,  # noqa: E402
                                       DEFAULT_HOLE_THRESHOLD, render, render_reference)
@@ -74,7 +75,7 @@ def parse_args(argv=None):
     p.add_argument("--size", type=int, default=None, help="triptych tile width=height")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--recipe", choices=("v1", "v2", "v3", "v4", "v5", "v6", "v7", "v8", "v9",
-                                                 "v10"),
+                                                 "v10", "v11"),
                    default="v1",
                    help="training recipe for every preset: v1 (default) the constant rate and "
                         "default ray mix of the earlier tables; v2 a cosine learning-rate decay "
@@ -95,7 +96,9 @@ def parse_args(argv=None):
                         "converted with Model.with_table_dtype); v8 v7 with the distance prior "
                         "for proposed (FieldConfig.prior_resolution = R); v9 v8 with the normal "
                         "task's priority 2 for proposed (preset version 6); v10 v9 with the "
-                        "occlusion task's priority 2 for proposed."
+                        "occlusion task's priority 2 for proposed; v11 v9 deciding proposed's windows at "
+                        "p(hit) > HIT_THRESHOLD_V7 (preset version 7: v9's models, query time "
+                        "only)."
                         " Other recipes than v1 write their triptychs to triptychs_<recipe>/")
     p.add_argument("--no-cache", action="store_true")
     p.add_argument("--out", default=None)
@@ -150,7 +153,7 @@ def main(argv=None) -> int:
     R = int(cfg["resolution"])
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    if cfg["recipe"] in ("v2", "v4", "v5", "v6", "v7", "v8", "v9", "v10"):
+    if cfg["recipe"] in ("v2", "v4", "v5", "v6", "v7", "v8", "v9", "v10", "v11"):
         from nif_cl.training.dataset import DatasetConfig
         from common import dataset_config
 
@@ -158,7 +161,7 @@ def main(argv=None) -> int:
         settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
             **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
             "interior_fraction": 0.2}))
-    if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10"):
+    if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10", "v11"):
         settings.update(midpoints=True)
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
                                 f"triptychs_{cfg['recipe']}")
@@ -175,22 +178,24 @@ def main(argv=None) -> int:
             if cfg["recipe"] == "v5" and pname == "proposed":
                 # preset version 3: only the uncertainty weighting reads task priorities
                 extra = dict(albedo_priority=ALBEDO_PRIORITY_V3, albedo_floor=ALBEDO_FLOOR_V3)
-            elif cfg["recipe"] in ("v6", "v7", "v8", "v9", "v10") and pname == "proposed":
+            elif cfg["recipe"] in ("v6", "v7", "v8", "v9", "v10", "v11") and pname == "proposed":
                 # preset version 4: version 2 + the separate albedo field; version 5 the same
                 # with float16 tables (trained as version 4, then converted)
                 extra = dict(albedo_field=DEFAULT_ALBEDO_FIELD)
-                if cfg["recipe"] in ("v7", "v8", "v9", "v10"):
+                if cfg["recipe"] in ("v7", "v8", "v9", "v10", "v11"):
                     extra["table_dtype"] = "float16"
-                if cfg["recipe"] in ("v8", "v9", "v10"):
+                if cfg["recipe"] in ("v8", "v9", "v10", "v11"):
                     extra["prior"] = True
-                if cfg["recipe"] in ("v9", "v10"):
+                if cfg["recipe"] in ("v9", "v10", "v11"):
                     extra["normal_priority"] = 2.0
                 if cfg["recipe"] == "v10":
                     extra["occlusion_priority"] = 2.0
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings, **extra)
-            if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10"):
+            if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10", "v11"):
                 with_parity_rule(model)
+            if cfg["recipe"] == "v11" and pname == "proposed":      # preset version 7
+                model.config = dataclasses.replace(model.config, hit_threshold=HIT_THRESHOLD_V7)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]))
             row = {"family": fam_name, "scene": scene, "preset": pname,
@@ -251,12 +256,13 @@ def main(argv=None) -> int:
                   else 1.0,
                   "proposed_albedo_floor": ALBEDO_FLOOR_V3 if cfg["recipe"] == "v5" else 0.0,
                   "proposed_albedo_field": (DEFAULT_ALBEDO_FIELD.to_dict()
-                                            if cfg["recipe"] in ("v6", "v7", "v8", "v9", "v10") else None),
-                  "proposed_table_dtype": "float16" if cfg["recipe"] in ("v7", "v8", "v9", "v10") else
+                                            if cfg["recipe"] in ("v6", "v7", "v8", "v9", "v10", "v11") else None),
+                  "proposed_table_dtype": "float16" if cfg["recipe"] in ("v7", "v8", "v9", "v10", "v11") else
                   "float32",
-                  "proposed_prior_resolution": R if cfg["recipe"] in ("v8", "v9", "v10") else 0,
-                  "proposed_normal_priority": 2.0 if cfg["recipe"] in ("v9", "v10") else 1.0,
+                  "proposed_prior_resolution": R if cfg["recipe"] in ("v8", "v9", "v10", "v11") else 0,
+                  "proposed_normal_priority": 2.0 if cfg["recipe"] in ("v9", "v10", "v11") else 1.0,
                   "proposed_occlusion_priority": 2.0 if cfg["recipe"] == "v10" else 1.0,
+                  "proposed_hit_threshold": HIT_THRESHOLD_V7 if cfg["recipe"] == "v11" else 0.5,
                   "hole_threshold_of_triptychs": DEFAULT_HOLE_THRESHOLD,
                   "hole_depth_threshold_of_triptychs": DEFAULT_HOLE_DEPTH_THRESHOLD,
                   "poses": int(cfg["poses"]), "rays": int(cfg["rays"]),

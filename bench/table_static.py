@@ -35,6 +35,7 @@ convergence``) and then overtakes them, so 600 steps would compare a half-traine
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -51,7 +52,8 @@ from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_head
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.model.model import PRESETS  # noqa: E402
-from nif_cl.model.config import DEFAULT_ALBEDO_FIELD, NORMAL_PRIORITY_V6  # noqa: E402
+from nif_cl.model.config import (DEFAULT_ALBEDO_FIELD, HIT_THRESHOLD_V7,  # noqa: E402
+                              NORMAL_PRIORITY_V6)
 from nif_cl.evaluation.render import render, render_reference  # noqa: E402
 
 FULL = dict(resolution=32, steps=1000, batch=8192, rays=16384, size=160,
@@ -73,14 +75,16 @@ def parse_args(argv=None):
     p.add_argument("--size", type=int, default=None, help="comparison image width=height")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-cache", action="store_true", help="retrain even if cached")
-    p.add_argument("--recipe", choices=("v1", "v3", "v9"), default="v1",
+    p.add_argument("--recipe", choices=("v1", "v3", "v9", "v11"), default="v1",
                    help="v1 (default): the presets as always; v3: preset version 2 (segment "
                         "midpoints + the run-parity rule), the models of table_deformed "
                         "--recipe v3 (bench/results/table_static_v3.json, images in "
                         "triptychs_v3/); v9: table_deformed's v9 (preset version 6 for "
                         "proposed, version 2 for the baselines, cosine decay and 35 %% "
                         "secondary rays; use --steps 2000): "
-                        "bench/results/table_static_v9.json, images in triptychs_v9/")
+                        "bench/results/table_static_v9.json, images in triptychs_v9/; v11: v9 "
+                        "deciding proposed's windows at p(hit) > HIT_THRESHOLD_V7 (preset "
+                        "version 7: v9's models, query time only)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     cfg = dict(QUICK if a.quick else FULL)
@@ -121,9 +125,9 @@ def main(argv=None) -> int:
     static = np.asarray(static, np.float64)[None, :]
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
-    if cfg["recipe"] in ("v3", "v9"):
+    if cfg["recipe"] in ("v3", "v9", "v11"):
         settings["midpoints"] = True
-    if cfg["recipe"] == "v9":       # exactly table_deformed.py's v9 settings (shared cache)
+    if cfg["recipe"] in ("v9", "v11"):   # exactly table_deformed.py's v9 settings (shared cache)
         from nif_cl.training.dataset import DatasetConfig
         from common import dataset_config
 
@@ -139,13 +143,15 @@ def main(argv=None) -> int:
         for pname in cfg["presets"]:
             t0 = time.perf_counter()
             extra = {}
-            if cfg["recipe"] == "v9" and pname == "proposed":
+            if cfg["recipe"] in ("v9", "v11") and pname == "proposed":
                 extra = dict(albedo_field=DEFAULT_ALBEDO_FIELD, table_dtype="float16",
                              prior=True, normal_priority=NORMAL_PRIORITY_V6)
             model, summ = load_or_train(raw, scene, fam_name, pname, queue=q,
                                         use_cache=cfg["cache"], **settings, **extra)
-            if cfg["recipe"] in ("v3", "v9"):
+            if cfg["recipe"] in ("v3", "v9", "v11"):
                 with_parity_rule(model)
+            if cfg["recipe"] == "v11" and pname == "proposed":      # preset version 7
+                model.config = dataclasses.replace(model.config, hit_threshold=HIT_THRESHOLD_V7)
             res = ev.evaluate(model, poses=static, n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]), per_pose=False)
             row = {"scene": scene, "preset": pname, **pick(res["vs_exact"])}
