@@ -58,6 +58,7 @@ Default size ≈ 9–10 min on 2 PoCL CPU cores when the table models are cached
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -79,7 +80,7 @@ from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.rt.ground_truth import GroundTruth  # noqa: E402
 from nif_cl.geometry.mesh import load_mesh  # noqa: E402
 from nif_cl.model.config import (ALBEDO_FLOOR_V3, ALBEDO_PRIORITY_V3,  # noqa: E402
-                                 DEFAULT_ALBEDO_FIELD, NORMAL_PRIORITY_V6)
+                                 DEFAULT_ALBEDO_FIELD, HIT_THRESHOLD_V7, NORMAL_PRIORITY_V6)
 from nif_cl.model.model import PRESETS  # noqa: E402
 from nif_cl.rt.traverse import Traverser, corner_dets  # noqa: E402
 from nif_cl.geometry.voxelize import voxelize, winding_number  # noqa: E402
@@ -125,6 +126,10 @@ def parse_args(argv=None):
                    help="with --midpoints: the hard section's proposed models are preset "
                         "version 6 (a separate albedo field, float16 tables, the distance "
                         "prior, the normal task's priority 2); the baselines stay version 2's")
+    p.add_argument("--version7", action="store_true",
+                   help="with --version6: the proposed models decide at p(hit) > "
+                        "HIT_THRESHOLD_V7 (preset version 7: version 6's models, query time "
+                        "only)")
     p.add_argument("--quickstart-recipe", action="store_true",
                    help="the hard section's models are trained with the quickstart's recipe "
                         "(cosine learning-rate decay; 45 %% outside, 35 %% secondary, 20 %% "
@@ -147,6 +152,9 @@ def parse_args(argv=None):
         p.error("--version6 needs --midpoints and not --version3")
     cfg["version6"] = bool(a.version6)
     cfg["quickstart_recipe"] = bool(a.quickstart_recipe)
+    if a.version7 and not a.version6:
+        p.error("--version7 needs --version6 (version 7 is version 6 deciding at 0.3)")
+    cfg["version7"] = bool(a.version7)
     cfg["sections"] = [s for s in a.sections.split(",") if s]
     bad = sorted(set(cfg["sections"]) - set(SECTIONS) - set(EXTRA_SECTIONS))
     if bad:
@@ -480,6 +488,8 @@ def section_hard(cfg, q):
         out["settings"]["version3"] = True
     if cfg.get("version6"):
         out["settings"]["version6"] = True
+    if cfg.get("version7"):
+        out["settings"]["version7"] = True
     sheet_set = dict(resolution=cfg["resolution"], steps=cfg["sheet_steps"],
                      batch=cfg["sheet_batch"], seed=cfg["seed"])
     if cfg.get("midpoints"):
@@ -495,9 +505,13 @@ def section_hard(cfg, q):
         sheet_set.update(recipe)
         out["settings"]["quickstart_recipe"] = True
 
-    def v2(model):
-        """--midpoints: preset version 2, so the parity rule too (query time, K = 1)."""
-        return with_parity_rule(model) if cfg.get("midpoints") else model
+    def v2(model, pname):
+        """--midpoints: preset version 2, so the parity rule too (query time, K = 1);
+        --version7: proposed decides at HIT_THRESHOLD_V7 (query time)."""
+        model = with_parity_rule(model) if cfg.get("midpoints") else model
+        if cfg.get("version7") and pname == "proposed":
+            model.config = dataclasses.replace(model.config, hit_threshold=HIT_THRESHOLD_V7)
+        return model
 
     def v3(pname):
         """--version3: the proposed model's albedo priority and floor (preset version 3)."""
@@ -524,7 +538,7 @@ def section_hard(cfg, q):
     for pname in [p for p in cfg["presets"] if p != "lsnif-static"]:
         model, summ = load_or_train(sheet, "sheet", "twist", pname, queue=q,
                                     use_cache=cfg["cache"], **sheet_set, **v3(pname))
-        model = v2(model)
+        model = v2(model, pname)
         refs = Refs(model, q)
         rows = []
         for th in held_out(model, cfg["hard_poses"], cfg["seed"] + 5):
@@ -543,7 +557,7 @@ def section_hard(cfg, q):
     for pname in cfg["presets"]:
         model, summ = load_or_train(teapot, "teapot", tp_case[0], pname, queue=q,
                                     use_cache=cfg["cache"], **settings, **v3(pname))
-        model = v2(model)
+        model = v2(model, pname)
         refs = Refs(model, q)
         rows_h, rows_b = [], []
         for th in held_out(model, cfg["hard_poses"], cfg["seed"] + 6):
@@ -561,7 +575,7 @@ def section_hard(cfg, q):
     for pname in cfg["presets"]:
         model, summ = load_or_train(bunny, "bunny", "twist", pname, queue=q,
                                     use_cache=cfg["cache"], **settings, **v3(pname))
-        model = v2(model)
+        model = v2(model, pname)
         refs = Refs(model, q)
         poses = held_out(model, cfg["hard_poses"], cfg["seed"] + 7)
         rows = {}
