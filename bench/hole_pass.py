@@ -19,6 +19,7 @@ cache (``out/bench_models/*.nif``) or any model file with the mesh it was traine
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -73,6 +74,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--parity", action="store_true",
                     help="turn the run-parity rule on (table_deformed does for recipes v3+)")
+    ap.add_argument("--hit-threshold", type=float, default=None,
+                    help="the models' ModelConfig.hit_threshold (the first pass's decision; "
+                         "0.3: preset version 7); default: as stored")
     ap.add_argument("--out", default=str(HERE / "results" / "hole_pass.json"))
     args = ap.parse_args(argv)
     if len(args.model) != len(args.mesh):
@@ -88,6 +92,8 @@ def main(argv=None):
         model = Model.load(path, queue=q, mesh=data.load(mesh))
         if args.parity:
             with_parity_rule(model)
+        if args.hit_threshold is not None:
+            model.config = dataclasses.replace(model.config, hit_threshold=args.hit_threshold)
         fam = model.deformation
         rest_mesh, _ = ev.prepare_mesh(model)
         poses, _ = ev.sample_poses(fam, args.poses, np.random.default_rng(args.seed),
