@@ -309,7 +309,7 @@ def test_presets_and_config_round_trip():
             assert v6 == v5 == preset(name, 2, resolution=24)
     with pytest.raises(ValueError, match="albedo_field must be a FieldConfig"):
         preset("proposed", albedo_field={"width": 32})
-    for bad in (0, 7, True, "2"):
+    for bad in (0, 8, True, "2"):
         with pytest.raises(ValueError, match="unknown preset version"):
             preset("proposed", version=bad)
     with pytest.raises(ValueError, match="unknown preset"):
