@@ -16,7 +16,9 @@ Contents:
   JSON-able summary of the training (steps, batch, samples/s, recoveries, wall time).
 * :func:`model_cache_path`, :func:`load_or_train`: trained models cached under ``out/``
   (git-ignored) so a harness can reuse another's models; the cache key is every setting
-  that changes the training.
+  that changes the training; :func:`quickstart_recipe` the quickstart's training settings;
+  :func:`with_parity_rule`, :func:`with_hit_threshold` the query-time switches of preset
+  versions 2 and 7.
 * :func:`pick`, :func:`markdown_table`, :func:`write_json`, :func:`device_header`.
 * :func:`tile_rows`: compose image tiles into one PNG (triptychs), with labels.
 * :func:`med`, :func:`outside_in_rays`, :func:`cpu_info`: the timing median, the
@@ -163,6 +165,28 @@ def model_cache_path(scene, family_name, preset_name, **settings) -> Path:
                       **settings}, sort_keys=True, default=str)
     h = hashlib.sha1(key.encode()).hexdigest()[:10]
     return MODEL_CACHE / f"{scene}_{family_name}_{preset_name}_{h}.nif"
+
+
+def quickstart_recipe() -> dict:
+    """The quickstart's training recipe as :func:`load_or_train` settings: the cosine
+    learning-rate decay and 45 / 35 / 20 % outside / secondary / interior rays on
+    :func:`dataset_config`'s chunking.  ``table_deformed`` recipes v2 and v4+,
+    ``table_static`` v9+ and ``stability --quickstart-recipe`` all take it from here, so
+    their cache keys agree (one trained model serves them all)."""
+    from nif_cl.training.dataset import DatasetConfig
+
+    return dict(lr_schedule="cosine", dataset=DatasetConfig(**{
+        **dataset_config().to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
+        "interior_fraction": 0.2}))
+
+
+def with_hit_threshold(model, threshold):
+    """``model`` deciding its windows at ``p(hit) > threshold`` (``ModelConfig.hit_threshold``:
+    query time only, so a cached version-6 model serves preset version 7 as is)."""
+    import dataclasses
+
+    model.config = dataclasses.replace(model.config, hit_threshold=float(threshold))
+    return model
 
 
 def with_parity_rule(model):

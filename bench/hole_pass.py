@@ -19,7 +19,6 @@ cache (``out/bench_models/*.nif``) or any model file with the mesh it was traine
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -29,7 +28,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import camera_for, print_device, with_parity_rule, write_json  # noqa: E402
+from common import (camera_for, print_device, with_hit_threshold, with_parity_rule,  # noqa: E402
+                    write_json)
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.evaluation import metrics, render  # noqa: E402
@@ -93,7 +93,7 @@ def main(argv=None):
         if args.parity:
             with_parity_rule(model)
         if args.hit_threshold is not None:
-            model.config = dataclasses.replace(model.config, hit_threshold=args.hit_threshold)
+            with_hit_threshold(model, args.hit_threshold)
         fam = model.deformation
         rest_mesh, _ = ev.prepare_mesh(model)
         poses, _ = ev.sample_poses(fam, args.poses, np.random.default_rng(args.seed),

@@ -58,7 +58,6 @@ Default size ≈ 9–10 min on 2 PoCL CPU cores when the table models are cached
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
 import time
@@ -70,8 +69,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import (RESULTS, dataset_config, device_header, load_or_train, make_family,  # noqa: E402
-                    markdown_table, pick, pyplot, save_figure, with_parity_rule, write_json)
+from common import (RESULTS, device_header, load_or_train, make_family,  # noqa: E402
+                    markdown_table, pick, pyplot, quickstart_recipe, save_figure,
+                    with_hit_threshold, with_parity_rule, write_json)
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.geometry import deform  # noqa: E402
@@ -496,11 +496,7 @@ def section_hard(cfg, q):
         sheet_set["midpoints"] = True
     if cfg.get("quickstart_recipe"):
         # the same settings (so the same cache keys) as bench/table_deformed.py v4+
-        from nif_cl.training.dataset import DatasetConfig
-
-        recipe = dict(lr_schedule="cosine", dataset=DatasetConfig(**{
-            **dataset_config().to_dict(), "outside_fraction": 0.45,
-            "secondary_fraction": 0.35, "interior_fraction": 0.2}))
+        recipe = quickstart_recipe()
         settings.update(recipe)
         sheet_set.update(recipe)
         out["settings"]["quickstart_recipe"] = True
@@ -510,7 +506,7 @@ def section_hard(cfg, q):
         --version7: proposed decides at HIT_THRESHOLD_V7 (query time)."""
         model = with_parity_rule(model) if cfg.get("midpoints") else model
         if cfg.get("version7") and pname == "proposed":
-            model.config = dataclasses.replace(model.config, hit_threshold=HIT_THRESHOLD_V7)
+            with_hit_threshold(model, HIT_THRESHOLD_V7)
         return model
 
     def v3(pname):

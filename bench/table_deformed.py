@@ -34,7 +34,6 @@ bunny/twist ones are shared with ``table_static.py``) ≈ 7 min after ``table_st
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -46,7 +45,8 @@ sys.path.insert(0, str(HERE))
 
 from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_header,  # noqa: E402
                     grouped_bars, load_or_train, make_family, markdown_table, panels, pick,
-                    with_parity_rule, write_columns, write_json)
+                    quickstart_recipe, with_hit_threshold, with_parity_rule, write_columns,
+                    write_json)
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
@@ -154,13 +154,7 @@ def main(argv=None) -> int:
     settings = dict(resolution=R, steps=int(cfg["steps"]), batch=int(cfg["batch"]),
                     seed=int(cfg["seed"]))
     if cfg["recipe"] in ("v2", "v4", "v5", "v6", "v7", "v8", "v9", "v10", "v11"):
-        from nif_cl.training.dataset import DatasetConfig
-        from common import dataset_config
-
-        base = dataset_config()
-        settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
-            **base.to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
-            "interior_fraction": 0.2}))
+        settings.update(quickstart_recipe())
     if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10", "v11"):
         settings.update(midpoints=True)
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
@@ -195,7 +189,7 @@ def main(argv=None) -> int:
             if cfg["recipe"] in ("v3", "v4", "v5", "v6", "v7", "v8", "v9", "v10", "v11"):
                 with_parity_rule(model)
             if cfg["recipe"] == "v11" and pname == "proposed":      # preset version 7
-                model.config = dataclasses.replace(model.config, hit_threshold=HIT_THRESHOLD_V7)
+                with_hit_threshold(model, HIT_THRESHOLD_V7)
             res = ev.evaluate(model, poses=int(cfg["poses"]), n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]))
             row = {"family": fam_name, "scene": scene, "preset": pname,

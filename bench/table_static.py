@@ -35,7 +35,6 @@ convergence``) and then overtakes them, so 600 steps would compare a half-traine
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -47,7 +46,8 @@ sys.path.insert(0, str(HERE))
 
 from common import (RESULTS, TABLE_METRICS, camera_for, depth_range, device_header,  # noqa: E402
                     grouped_bars, load_or_train, make_family, markdown_table, panels, pick,
-                    with_parity_rule, write_columns, write_json)
+                    quickstart_recipe, with_hit_threshold, with_parity_rule, write_columns,
+                    write_json)
 
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
@@ -128,12 +128,7 @@ def main(argv=None) -> int:
     if cfg["recipe"] in ("v3", "v9", "v11"):
         settings["midpoints"] = True
     if cfg["recipe"] in ("v9", "v11"):   # exactly table_deformed.py's v9 settings (shared cache)
-        from nif_cl.training.dataset import DatasetConfig
-        from common import dataset_config
-
-        settings.update(lr_schedule="cosine", dataset=DatasetConfig(**{
-            **dataset_config().to_dict(), "outside_fraction": 0.45, "secondary_fraction": 0.35,
-            "interior_fraction": 0.2}))
+        settings.update(quickstart_recipe())
     tdir = cfg["out"].parent / ("triptychs" if cfg["recipe"] == "v1" else
                                 f"triptychs_{cfg['recipe']}")
     rows, entries = [], []
@@ -151,7 +146,7 @@ def main(argv=None) -> int:
             if cfg["recipe"] in ("v3", "v9", "v11"):
                 with_parity_rule(model)
             if cfg["recipe"] == "v11" and pname == "proposed":      # preset version 7
-                model.config = dataclasses.replace(model.config, hit_threshold=HIT_THRESHOLD_V7)
+                with_hit_threshold(model, HIT_THRESHOLD_V7)
             res = ev.evaluate(model, poses=static, n_rays=int(cfg["rays"]),
                               seed=int(cfg["seed"]), per_pose=False)
             row = {"scene": scene, "preset": pname, **pick(res["vs_exact"])}

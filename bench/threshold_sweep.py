@@ -14,14 +14,13 @@ JSON (``--out``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from common import print_device, with_parity_rule, write_json  # noqa: E402
+from common import print_device, with_hit_threshold, with_parity_rule, write_json  # noqa: E402
 from nif_cl import data, runtime  # noqa: E402
 from nif_cl.evaluation import evaluate as ev  # noqa: E402
 from nif_cl.model.model import Model  # noqa: E402
@@ -66,7 +65,7 @@ def main(argv=None):
         print("| threshold | normal ° | distance (vox) | hit accuracy | false miss | false hit |")
         print("|---|---|---|---|---|---|")
         for thr in thresholds:
-            model.config = dataclasses.replace(model.config, hit_threshold=thr)
+            with_hit_threshold(model, thr)
             res = ev.evaluate(model, poses=args.poses, n_rays=args.rays, seed=args.seed)
             both = {a: {k: float(res[f"vs_{a}"][k]) for k in KEYS}
                     for a in ("exact", "linearized")}

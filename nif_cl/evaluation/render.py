@@ -104,13 +104,12 @@ def _store(img: Image, where, q, shape) -> np.ndarray:
     return hit
 
 
-def _threshold_arg(name, value, model):
-    """``"auto"`` → the module default for a :class:`~nif_cl.model.Model` (``None`` for other
+def _threshold_arg(name, value, model, default):
+    """``"auto"`` → ``default`` for a :class:`~nif_cl.model.Model` (``None`` for other
     models); ``None`` or a number in ``(0, 1)`` as given; anything else ``ValueError``."""
     if isinstance(value, str) and value == "auto":
         from ..model.model import Model
-        return None if not isinstance(model, Model) else (
-            DEFAULT_HOLE_THRESHOLD if name == "hole_threshold" else DEFAULT_HOLE_DEPTH_THRESHOLD)
+        return default if isinstance(model, Model) else None
     if value is not None and (
             isinstance(value, (bool, np.bool_, str)) or
             not isinstance(value, (int, float, np.integer, np.floating)) or
@@ -170,8 +169,10 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
     if isinstance(tile_pixels, bool) or not isinstance(tile_pixels, (int, np.integer)) or \
             tile_pixels < 1:
         raise ValueError(f"tile_pixels must be a positive integer, got {tile_pixels!r}")
-    hole_threshold = _threshold_arg("hole_threshold", hole_threshold, model)
-    hole_depth_threshold = _threshold_arg("hole_depth_threshold", hole_depth_threshold, model)
+    hole_threshold = _threshold_arg("hole_threshold", hole_threshold, model,
+                                    DEFAULT_HOLE_THRESHOLD)
+    hole_depth_threshold = _threshold_arg("hole_depth_threshold", hole_depth_threshold, model,
+                                          DEFAULT_HOLE_DEPTH_THRESHOLD)
     if hole_threshold is not None and hole_depth_threshold is not None:
         res = getattr(model, "resolution", None)
         if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 1:
@@ -201,6 +202,11 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
     if hole_depth_threshold is None:
         return img
     voxel = 1.0 / int(model.resolution)
+    margin = metrics.HOLE_DEPTH_MARGIN_VOXELS * voxel
+    # within the caller's (scalar) interval, if one was given for the whole image
+    user_t0, user_t1 = float(kw.get("tmin", 0.0)), float(kw.get("tmax", np.inf))
+    depth_kw = {**{k: v for k, v in kw.items() if k not in ("tmin", "tmax")},
+                "hit_threshold": hole_depth_threshold}
     tried[:] = False
     for _ in range(HOLE_PASSES):
         todo = metrics.isolated_misses(img.hit) & ~tried
@@ -211,13 +217,8 @@ def render(model, camera: Camera, theta, tile_pixels: int = RENDER_TILE_PIXELS,
             break
         ys, xs, lo, hi = ys[ok], xs[ok], lo[ok], hi[ok]
         tried[ys, xs] = True
-        m = metrics.HOLE_DEPTH_MARGIN_VOXELS * voxel
-        # within the caller's (scalar) interval, if one was given for the whole image
-        t0 = np.maximum(lo - m, float(kw.get("tmin", 0.0)))
-        t1 = np.minimum(hi + m, float(kw.get("tmax", np.inf)))
-        rest = {k: v for k, v in kw.items() if k not in ("tmin", "tmax")}
-        _retrace(img, model, camera, theta, ys, xs, rows,
-                 {**rest, "hit_threshold": hole_depth_threshold}, tmin=t0, tmax=t1)
+        _retrace(img, model, camera, theta, ys, xs, rows, depth_kw,
+                 tmin=np.maximum(lo - margin, user_t0), tmax=np.minimum(hi + margin, user_t1))
     return img
 
 
